@@ -1,0 +1,109 @@
+"""Every difference between the DOLFINx releases we support, in one place.
+
+Debian 12 ships DOLFINx 0.5.2, Debian 13 ships 0.9.0.  Nothing outside this
+module may branch on the version: it asks this module instead.
+"""
+from __future__ import annotations
+
+import numpy as np
+import dolfinx
+import dolfinx.fem
+import dolfinx.fem.petsc  # noqa: F401  (explicit import needed from 0.7 on)
+import dolfinx.io
+import dolfinx.mesh
+import ufl
+
+DOLFINX_VERSION = tuple(int(v) for v in dolfinx.__version__.split(".")[:2])
+LEGACY = DOLFINX_VERSION < (0, 7)  # 0.5/0.6: ufl elements, FunctionSpace class
+
+if LEGACY:
+    from dolfinx.io import gmshio as _gmshio
+else:  # pragma: no cover - exercised on Debian 13
+    import basix.ufl
+    from dolfinx.io import gmshio as _gmshio
+
+
+# --------------------------------------------------------------------- spaces
+def element(mesh, family: str, degree: int, shape: tuple[int, ...] | None = None):
+    """A finite element on ``mesh``'s cell; ``shape=(n,)`` for an n-vector."""
+    if LEGACY:
+        cell = mesh.ufl_cell()
+        if shape:
+            return ufl.VectorElement(family, cell, degree, dim=shape[0])
+        return ufl.FiniteElement(family, cell, degree)
+    return basix.ufl.element(family, mesh.basix_cell(), degree,
+                             shape=tuple(shape) if shape else None)
+
+
+def mixed_element(elements):
+    if LEGACY:
+        return ufl.MixedElement(list(elements))
+    return basix.ufl.mixed_element(list(elements))
+
+
+def function_space(mesh, elem_or_spec):
+    """A function space from an element of :func:`element`/:func:`mixed_element`
+    or from a tuple ``(family, degree)`` / ``(family, degree, shape)``."""
+    if isinstance(elem_or_spec, tuple):
+        elem_or_spec = element(mesh, *elem_or_spec)
+    if LEGACY:
+        return dolfinx.fem.FunctionSpace(mesh, elem_or_spec)
+    return dolfinx.fem.functionspace(mesh, elem_or_spec)
+
+
+def interpolation_points(V):
+    pts = V.element.interpolation_points
+    return pts() if callable(pts) else pts
+
+
+def expression(expr, V):
+    """A ``dolfinx.fem.Expression`` evaluated at the interpolation points of V."""
+    return dolfinx.fem.Expression(expr, interpolation_points(V))
+
+
+# ---------------------------------------------------------------- functions
+def petsc_vec(function):
+    """The PETSc Vec wrapping a Function's dof array (owned + ghosts)."""
+    return function.vector if LEGACY else function.x.petsc_vec
+
+
+# -------------------------------------------------------------------- meshes
+def model_to_mesh(model, comm, rank: int, gdim: int):
+    """gmsh model -> (mesh, cell_tags, facet_tags)."""
+    out = _gmshio.model_to_mesh(model, comm, rank, gdim=gdim)
+    if isinstance(out, tuple):
+        return out[0], out[1], out[2]
+    return out.mesh, out.cell_tags, out.facet_tags  # pragma: no cover (0.10+)
+
+
+def create_submesh(mesh, dim: int, entities):
+    """-> (submesh, entity_map, vertex_map, geometry_node_map), maps as numpy
+    int32 arrays (submesh local index -> parent local index)."""
+    out = dolfinx.mesh.create_submesh(mesh, dim, np.asarray(entities, dtype=np.int32))
+    sub = out[0]
+    maps = []
+    for m in out[1:4]:
+        if hasattr(m, "sub_topology_to_topology"):  # pragma: no cover (0.10+)
+            m = m.sub_topology_to_topology(np.arange(len(m)), inverse=False)
+        maps.append(np.asarray(m, dtype=np.int32))
+    return sub, maps[0], maps[1], maps[2]
+
+
+def compute_incident_entities(mesh, entities, d0: int, d1: int):
+    arg = mesh if LEGACY else mesh.topology
+    return dolfinx.mesh.compute_incident_entities(arg, np.asarray(entities, dtype=np.int32), d0, d1)
+
+
+def geometry_dofmap(mesh) -> np.ndarray:
+    """Cell -> geometry node indices as a 2D array."""
+    dm = mesh.geometry.dofmap
+    if isinstance(dm, np.ndarray):
+        return dm
+    return dm.array.reshape(-1, dm.links(0).size)
+
+
+def write_meshtags(xdmf, mesh, tags):
+    if LEGACY:
+        xdmf.write_meshtags(tags)
+    else:
+        xdmf.write_meshtags(tags, mesh.geometry)
