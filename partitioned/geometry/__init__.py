@@ -1,0 +1,17 @@
+"""Idealised, fully tagged CNS geometries (gmsh OCC) for the partitioned solvers.
+
+Generators (see :mod:`.generators`): ``cns`` (closed full CNS, axisymmetric or
+3D), ``spinal_canal`` (a spinal segment), ``box`` and ``channel`` (small test
+geometries).  Every region and boundary carries the tags of
+:mod:`partitioned.tags`.
+"""
+from .generators import default_dimensions, GENERATOR_VERSION, MODES  # noqa: F401
+from .build import build_mesh, MeshBundle  # noqa: F401
+
+GENERATORS = tuple(MODES)
+from .report import mesh_report, format_report, write_mesh_outputs  # noqa: F401,E402
+from .submesh import extract_submesh, extract_dura, SubmeshBundle  # noqa: F401,E402
+
+__all__ = ["GENERATORS", "default_dimensions", "build_mesh", "MeshBundle", "mesh_report",
+           "format_report", "write_mesh_outputs", "extract_submesh", "extract_dura",
+           "SubmeshBundle"]

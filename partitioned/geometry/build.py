@@ -1,0 +1,209 @@
+"""build_mesh: gmsh on rank 0, an on-disk .msh cache, DOLFINx mesh + tags."""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from mpi4py import MPI
+
+from .. import compat, tags
+from . import generators as G
+
+# number of gmsh mesh generations in this process (the cache test reads it)
+GMSH_RUNS = 0
+LAST_TIMING: dict = {}
+
+
+@dataclass
+class MeshBundle:
+    mesh: object
+    cell_tags: object
+    facet_tags: object
+    mode: str
+    generator: str
+    dimensions: dict
+    refinement: int
+    msh_path: str
+    mesh_size: float = 1.0
+    options: dict = field(default_factory=dict)
+    from_cache: bool = False
+
+    @property
+    def axisymmetric(self) -> bool:
+        return self.mode == "axisymmetric"
+
+
+def default_cache_dir() -> str:
+    return os.path.join(os.path.expanduser("~"), ".cache", "partitioned", "meshes")
+
+
+def cache_key(generator, mode, dims, refinement, mesh_size, opts) -> str:
+    import gmsh
+    payload = json.dumps({"g": generator, "m": mode, "d": dims, "r": int(refinement),
+                          "s": float(mesh_size), "o": opts, "v": G.GENERATOR_VERSION,
+                          "gmsh": gmsh.__version__}, sort_keys=True)
+    return hashlib.sha256(payload.encode()).hexdigest()[:20]
+
+
+def build_mesh(generator, mode, dimensions=None, refinement=0, mesh_size=1.0,
+               options=None, comm=MPI.COMM_WORLD, cache_dir=None) -> MeshBundle:
+    """Build (or read from the cache) a tagged mesh; see the package docstring."""
+    global GMSH_RUNS
+    dims, opts = G.resolve(generator, mode, dimensions, options)
+    G.make_profile(generator, mode, dims, opts)  # validate dims on every rank
+    gdim = 3 if mode == "3d" else 2
+    cache_dir = cache_dir or default_cache_dir()
+    path = os.path.join(cache_dir, f"{generator}-{mode}-r{refinement}-"
+                        f"{cache_key(generator, mode, dims, refinement, mesh_size, opts)}.msh")
+    from_cache = False
+    err = None
+    own = False
+    import gmsh
+    if comm.rank == 0:
+        try:
+            own = not (hasattr(gmsh, "isInitialized") and gmsh.isInitialized())
+            if own:
+                gmsh.initialize()
+            gmsh.option.setNumber("General.Terminal", 0)
+            gmsh.model.add(f"partitioned-{generator}")
+            if os.path.exists(path):
+                gmsh.merge(path)
+                from_cache = True
+            else:
+                t0 = time.perf_counter()
+                _generate(generator, mode, dims, opts, refinement, mesh_size)
+                GMSH_RUNS += 1
+                LAST_TIMING.clear()
+                LAST_TIMING.update(gmsh_seconds=time.perf_counter() - t0)
+                os.makedirs(cache_dir, exist_ok=True)
+                tmp = f"{path}.{os.getpid()}.tmp.msh"
+                gmsh.option.setNumber("Mesh.MshFileVersion", 4.1)
+                gmsh.write(tmp)
+                os.replace(tmp, path)
+        except Exception as e:  # report on all ranks instead of hanging
+            import traceback
+            traceback.print_exc()
+            err = e
+    err_msg = comm.bcast(None if err is None else repr(err), root=0)
+    if err_msg is not None:
+        if comm.rank == 0:
+            _gmsh_cleanup(own)
+            raise err
+        raise RuntimeError(f"mesh generation failed on rank 0: {err_msg}")
+    from_cache = comm.bcast(from_cache, root=0)
+    model = gmsh.model if comm.rank == 0 else None
+    mesh, ct, ft = compat.model_to_mesh(model, comm, 0, gdim)
+    if comm.rank == 0:
+        _gmsh_cleanup(own)
+    ct.name, ft.name = "cell_tags", "facet_tags"
+    mesh.topology.create_connectivity(gdim - 1, gdim)
+    return MeshBundle(mesh, ct, ft, mode, generator, dims, int(refinement), path,
+                      float(mesh_size), opts, from_cache)
+
+
+def _gmsh_cleanup(own):
+    import gmsh
+    try:
+        gmsh.model.remove()
+    except Exception:
+        pass
+    if own:
+        gmsh.finalize()
+
+
+# --------------------------------------------------------------- generation
+def _generate(generator, mode, dims, opts, refinement, mesh_size):
+    import gmsh
+    occ = gmsh.model.occ
+    prof = G.make_profile(generator, mode, dims, opts)
+    prof.build(occ)
+    tdim = 3 if mode == "3d" else 2
+    revolved = mode == "3d" and generator != "box"
+    if revolved:
+        surfs = gmsh.model.getEntities(2)
+        out = occ.revolve(surfs, 0, 0, 0, 0, 1, 0, 2 * math.pi)
+        vols = [e for e in out if e[0] == 3]
+        occ.remove(surfs, recursive=False)
+        occ.synchronize()
+        if len(vols) > 1:
+            occ.fragment(vols[:1], vols[1:])
+        occ.rotate(gmsh.model.occ.getEntities(3), 0, 0, 0, 1, 0, 0, math.pi / 2)
+        occ.synchronize()
+
+    scale = float(mesh_size) * 2.0 ** (-int(refinement))
+
+    def coords_rz(x, y, z):
+        if mode == "3d":
+            if generator == "box":
+                return x, z
+            return math.hypot(x, y), z
+        return x, y
+
+    def size_cb(dim, tag, x, y, z, lc=None):
+        r, zz = coords_rz(x, y, z)
+        return scale * prof.size(r, zz)
+
+    gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+    gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+    gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+    gmsh.option.setNumber("Mesh.Algorithm", 6)
+    gmsh.option.setNumber("Mesh.Algorithm3D", 1)
+    gmsh.model.mesh.setSizeCallback(size_cb)
+    gmsh.model.mesh.generate(tdim)
+    _classify(prof, mode, generator, tdim)
+
+
+def _classify(prof, mode, generator, tdim):
+    import gmsh
+    ntags, ncoords, _ = gmsh.model.mesh.getNodes()
+    lookup = np.zeros(int(ntags.max()) + 1, dtype=np.int64)
+    lookup[ntags.astype(np.int64)] = np.arange(len(ntags))
+    X = ncoords.reshape(-1, 3)
+    if mode == "3d":
+        if generator == "box":
+            R, Z = X[:, 0], X[:, 2]
+        else:
+            R, Z = np.hypot(X[:, 0], X[:, 1]), X[:, 2]
+    else:
+        R, Z = X[:, 0], X[:, 1]
+    extent = float(max(np.ptp(X[:, 0]), np.ptp(X[:, 1]), np.ptp(X[:, 2])))
+    tol = 1e-7 * extent + 1e-12
+
+    cell_name = {}
+    for _, ent in gmsh.model.getEntities(tdim):
+        types, _, nodes = gmsh.model.mesh.getElements(tdim, ent)
+        idx = lookup[np.asarray(nodes[0], dtype=np.int64)]
+        nv = len(idx) // (tdim + 1) if len(types) else 0
+        idx = idx.reshape(nv, -1)[:, : tdim + 1]
+        rc, zc = R[idx].mean(axis=1), Z[idx].mean(axis=1)
+        names = prof.classify_cells(rc, zc)
+        vals, counts = np.unique(names.astype(str), return_counts=True)
+        cell_name[ent] = str(vals[np.argmax(counts)])
+    groups: dict[str, list[int]] = {}
+    for ent, n in cell_name.items():
+        groups.setdefault(n, []).append(ent)
+    for n, ents in groups.items():
+        gmsh.model.addPhysicalGroup(tdim, ents, tags.CELL[n])
+        gmsh.model.setPhysicalName(tdim, tags.CELL[n], n)
+
+    fgroups: dict[str, list[int]] = {}
+    for _, ent in gmsh.model.getEntities(tdim - 1):
+        up, _ = gmsh.model.getAdjacencies(tdim - 1, ent)
+        cells = [cell_name[int(u)] for u in up if int(u) in cell_name]
+        if not cells:
+            continue
+        nt, _, _ = gmsh.model.mesh.getNodes(tdim - 1, ent, includeBoundary=True)
+        if len(nt) == 0:
+            continue
+        idx = lookup[np.asarray(nt, dtype=np.int64)]
+        name = prof.classify_facet(cells, R[idx], Z[idx], tol)
+        if name is not None:
+            fgroups.setdefault(name, []).append(ent)
+    for n, ents in fgroups.items():
+        gmsh.model.addPhysicalGroup(tdim - 1, ents, tags.FACET[n])
+        gmsh.model.setPhysicalName(tdim - 1, tags.FACET[n], n)
