@@ -1,0 +1,57 @@
+"""Reductions over an mpi4py communicator (or none, for serial use).
+
+All norms and dot products in :mod:`couplers` go through :class:`Reducer`, so
+that each rank only ever holds its *owned* entries of the interface data and
+every rank sees the same reduced numbers.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+try:  # mpi4py is optional for purely serial use
+    from mpi4py import MPI as _MPI
+except Exception:  # pragma: no cover - mpi4py is installed on our machines
+    _MPI = None
+
+
+def default_comm():
+    """``MPI.COMM_WORLD`` if mpi4py is importable, else ``None`` (serial)."""
+    return _MPI.COMM_WORLD if _MPI is not None else None
+
+
+class Reducer:
+    """Sum reductions over ``comm`` (``None`` or a size-1 communicator: no-op)."""
+
+    def __init__(self, comm=None):
+        self.comm = comm
+        self.size = 1 if comm is None else comm.Get_size()
+        self.rank = 0 if comm is None else comm.Get_rank()
+
+    def sum(self, local) -> np.ndarray:
+        """Element-wise global sum of a float array (same shape on every rank)."""
+        local = np.ascontiguousarray(local, dtype=np.float64)
+        if self.size == 1 or local.size == 0:
+            return local.copy()
+        out = np.empty_like(local)
+        self.comm.Allreduce(local, out, op=_MPI.SUM)
+        return out
+
+    def max_int(self, local) -> np.ndarray:
+        """Element-wise global maximum of an int array (used for flags)."""
+        local = np.ascontiguousarray(local, dtype=np.int64)
+        if self.size == 1 or local.size == 0:
+            return local.copy()
+        out = np.empty_like(local)
+        self.comm.Allreduce(local, out, op=_MPI.MAX)
+        return out
+
+    def dot(self, a, b) -> float:
+        return float(self.sum(np.array([np.dot(a, b)]))[0])
+
+    def norm(self, a) -> float:
+        return float(np.sqrt(self.sum(np.array([np.dot(a, a)]))[0]))
+
+    def max_float(self, value: float) -> float:
+        if self.size == 1:
+            return float(value)
+        return float(self.comm.allreduce(float(value), op=_MPI.MAX))

@@ -1,0 +1,140 @@
+"""Convergence and divergence criteria of the coupling iterations."""
+from __future__ import annotations
+
+import math
+from typing import Mapping
+
+
+class CouplingError(RuntimeError):
+    """Base class of the coupling failures."""
+
+
+class CouplingDiverged(CouplingError):
+    """Residual growth past ``divergence_factor`` or NaN/Inf in coupling data.
+
+    Attributes: ``step``, ``iteration``, ``field``, ``participant`` (None
+    unless a participant returned non-finite data), ``residuals``.
+    """
+
+    def __init__(self, message, step, iteration, field, participant=None, residuals=None):
+        super().__init__(message)
+        self.step = step
+        self.iteration = iteration
+        self.field = field
+        self.participant = participant
+        self.residuals = dict(residuals or {})
+
+
+class CouplingNotConverged(CouplingError):
+    """Max iterations reached with ``on_max_iterations="error"``.
+
+    Attributes: ``step``, ``iteration`` (the last one, 0-based), and
+    ``residuals`` ({field: absolute residual norm} of that iteration).
+    """
+
+    def __init__(self, step, iteration, residuals, thresholds=None):
+        self.step = step
+        self.iteration = iteration
+        self.residuals = dict(residuals)
+        self.thresholds = dict(thresholds or {})
+        parts = ", ".join(
+            f"{f}: {r:.3e}" + (f" > {self.thresholds[f]:.3e}" if f in self.thresholds else "")
+            for f, r in self.residuals.items())
+        super().__init__(f"coupling not converged in step {step} after {iteration + 1} "
+                         f"iterations; residual norms {parts}")
+
+
+def _per_field(value, fields, what, known=None):
+    if isinstance(value, Mapping):
+        out = {}
+        for f in fields:
+            if f in value:
+                out[f] = float(value[f])
+            elif "*" in value:
+                out[f] = float(value["*"])
+            else:
+                raise ValueError(f"Convergence.{what} has no entry for field {f!r} "
+                                 f"(and no '*' default)")
+        known = set(fields) | set(known or ())
+        unknown = [k for k in value if k != "*" and k not in known]
+        if unknown:
+            raise ValueError(f"Convergence.{what} names unknown fields {unknown}; "
+                             f"known fields are {sorted(known)}")
+        return out
+    return {f: float(value) for f in fields}
+
+
+class Convergence:
+    """Per-field convergence measure of the coupling iterations.
+
+    A field ``f`` is converged when ``||r_f|| <= max(relative_f * ||x̃_f||,
+    absolute_f)``, with ``r = x̃ - x`` the coupling residual and ``x̃`` the
+    field as produced by the participants in this iteration (global 2-norms
+    over all ranks, in the field's own units).  The step is converged when
+    every coupled field is, and at least ``min_iterations`` iterations ran.
+
+    ``relative`` / ``absolute`` are a number for all fields or a dict
+    ``{field: value}`` (key ``"*"`` gives a default).
+
+    At ``max_iterations`` without convergence, ``on_max_iterations="error"``
+    raises :class:`CouplingNotConverged`; ``"warn"`` logs a warning (logger
+    ``couplers``) and accepts the last iterate.
+
+    Divergence: a field's residual norm beyond ``divergence_factor`` × its
+    first residual norm of the step raises :class:`CouplingDiverged`.
+    """
+
+    def __init__(self, relative=1e-6, absolute=0.0, min_iterations=1, max_iterations=50,
+                 on_max_iterations="error", divergence_factor=1e6):
+        if on_max_iterations not in ("error", "warn"):
+            raise ValueError(f"on_max_iterations must be 'error' or 'warn', "
+                             f"not {on_max_iterations!r}")
+        if min_iterations < 1 or max_iterations < min_iterations:
+            raise ValueError("need 1 <= min_iterations <= max_iterations")
+        if not divergence_factor > 1:
+            raise ValueError("divergence_factor must be > 1")
+        self.relative = relative
+        self.absolute = absolute
+        self.min_iterations = int(min_iterations)
+        self.max_iterations = int(max_iterations)
+        self.on_max_iterations = on_max_iterations
+        self.divergence_factor = float(divergence_factor)
+        self._rel = None
+        self._abs = None
+
+    def bind(self, fields, known=None):
+        """Resolve per-field tolerances for the scheme's coupled ``fields``;
+        dict keys may also name other ``known`` fields (e.g. a field coupled
+        only in the parallel scheme), which are then ignored."""
+        self._rel = _per_field(self.relative, fields, "relative", known)
+        self._abs = _per_field(self.absolute, fields, "absolute", known)
+        for f in fields:
+            if self._rel[f] < 0 or self._abs[f] < 0:
+                raise ValueError(f"negative tolerance for field {f!r}")
+            if self._rel[f] == 0 and self._abs[f] == 0:
+                raise ValueError(f"field {f!r}: relative and absolute tolerance both zero")
+        return self
+
+    def relative_of(self, field):
+        return self._rel[field]
+
+    def absolute_of(self, field):
+        return self._abs[field]
+
+    def thresholds(self, xt_norms: Mapping[str, float]) -> dict:
+        """``{field: max(relative_f * ||x̃_f||, absolute_f)}``."""
+        return {f: max(self._rel[f] * n, self._abs[f]) for f, n in xt_norms.items()}
+
+    def field_converged(self, r_norms, xt_norms) -> dict:
+        th = self.thresholds(xt_norms)
+        return {f: bool(r_norms[f] <= th[f]) for f in r_norms}
+
+    def diverged_field(self, r_norms, first_norms):
+        """First field whose residual is non-finite or grew past the bound, else None."""
+        for f, r in r_norms.items():
+            if not math.isfinite(r):
+                return f
+            base = first_norms[f]
+            if base > 0 and r > self.divergence_factor * base:
+                return f
+        return None

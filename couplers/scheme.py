@@ -1,0 +1,356 @@
+"""Serial (Gauss–Seidel) and parallel (Jacobi) implicit coupling schemes."""
+from __future__ import annotations
+
+import logging
+import math
+import time as _time
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import numpy as np
+
+from ._comm import Reducer, default_comm
+from .acceleration import Acceleration, ConstantRelaxation
+from .convergence import Convergence, CouplingDiverged, CouplingNotConverged
+from .layout import FieldLayout
+from .log import IterationLog
+from .participant import Participant
+
+logger = logging.getLogger("couplers")
+
+_STATE_VERSION = 1
+
+
+@dataclass
+class StepReport:
+    """What happened in one coupling step (time window).
+
+    Per-iteration lists have one entry per coupling iteration (participant
+    evaluation round).  ``residuals[f]`` are absolute global 2-norms of
+    ``r_f = x̃_f - x_f`` (field units), ``relative_residuals[f]`` are
+    ``||r_f|| / ||x̃_f||``.  ``qn_used/filtered/dropped`` count the
+    quasi-Newton columns in the update made after each iteration (0 for the
+    last, converged one, where no update is made).  ``wall_time`` sums the
+    seconds spent in each participant's ``solve`` on this rank.
+    """
+
+    step: int
+    time: float
+    iterations: int = 0
+    converged: bool = False
+    status: str = "running"
+    residuals: dict = field(default_factory=dict)
+    relative_residuals: dict = field(default_factory=dict)
+    qn_used: list = field(default_factory=list)
+    qn_filtered: list = field(default_factory=list)
+    qn_dropped: list = field(default_factory=list)
+    omega: list = field(default_factory=list)
+    wall_time: dict = field(default_factory=dict)
+    wall_time_iterations: list = field(default_factory=list)
+
+    @property
+    def total_filtered(self) -> int:
+        return int(sum(self.qn_filtered))
+
+    @property
+    def total_dropped(self) -> int:
+        return int(sum(self.qn_dropped))
+
+
+class CouplingScheme:
+    """An implicit partitioned coupling scheme over named interface data.
+
+    Parameters
+    ----------
+    participants:
+        Two or more :class:`Participant`; every field is written by exactly
+        one of them.
+    kind:
+        ``"serial"`` (Gauss–Seidel): the participants run in ``order``
+        groups (default: the first participant, then all others as one
+        group).  The first group runs on the current iterate ``x`` = the
+        coupled fields it reads; every later group runs, in turn, on the
+        freshest data (participants within one group see the same data and
+        are independent of each other).  ``x̃`` = those fields as then
+        written, ``r = x̃ - x``, and the acceleration gives the next ``x``.
+        ``"parallel"`` (Jacobi): all participants run on the previous
+        iterate; the coupled vector is every written field.
+    acceleration:
+        An :class:`~couplers.acceleration.Acceleration` (default: constant
+        relaxation with ω = 1).  The scheme binds it; do not share one
+        instance between schemes.
+    convergence:
+        A :class:`Convergence` (default ``Convergence()``).
+    comm:
+        mpi4py communicator over which the fields' entries are distributed
+        (each rank passes and receives its owned entries); ``None`` means
+        ``MPI.COMM_WORLD``; pass ``MPI.COMM_SELF`` for a rank-local scheme.
+    log:
+        An :class:`IterationLog` or None.
+    initial:
+        ``{field: array}`` initial values: at least the coupled fields
+        (the iterate of the first step) and every field read but written by
+        no participant (constant data).
+    order:
+        Serial groups, e.g. ``[["fluid"], ["porous", "dura", "valve"]]``.
+    extrapolation:
+        0 (default): each step starts from the last step's converged
+        values; 1: linear extrapolation ``2 x_n - x_{n-1}`` of them.
+    """
+
+    def __init__(self, participants: Sequence[Participant], kind="serial",
+                 acceleration: Optional[Acceleration] = None,
+                 convergence: Optional[Convergence] = None, comm=None,
+                 log: Optional[IterationLog] = None, initial=None, order=None,
+                 extrapolation=0):
+        self.participants = list(participants)
+        if len(self.participants) < 2:
+            raise ValueError("a coupling scheme needs at least two participants")
+        names = [p.name for p in self.participants]
+        if len(set(names)) != len(names):
+            raise ValueError(f"participant names are not unique: {names}")
+        self._by_name = {p.name: p for p in self.participants}
+        if kind not in ("serial", "parallel"):
+            raise ValueError(f"kind must be 'serial' or 'parallel', not {kind!r}")
+        self.kind = kind
+        if extrapolation not in (0, 1):
+            raise ValueError("extrapolation must be 0 or 1")
+        self.extrapolation = extrapolation
+        self.comm = default_comm() if comm is None else comm
+        self.reducer = Reducer(self.comm)
+
+        self.writer_of = {}
+        for p in self.participants:
+            for f in p.writes:
+                if f in self.writer_of:
+                    raise ValueError(f"field {f!r} is written by both "
+                                     f"{self.writer_of[f]!r} and {p.name!r}")
+                self.writer_of[f] = p.name
+
+        if kind == "serial":
+            if order is None:
+                order = [[names[0]], names[1:]]
+            self.order = [[self._participant(n).name for n in g] for g in order if g]
+            flat = [n for g in self.order for n in g]
+            if sorted(flat) != sorted(names):
+                raise ValueError(f"order {order} must name every participant exactly once")
+            coupled = []
+            for n in self.order[0]:
+                for f in self._by_name[n].reads:
+                    if f in self.writer_of and f not in coupled:
+                        coupled.append(f)
+            if not coupled:
+                raise ValueError(f"the first group {self.order[0]} reads no field that "
+                                 f"another participant writes: nothing to couple")
+        else:
+            if order is not None:
+                raise ValueError("order applies to serial schemes only")
+            self.order = [names]
+            coupled = [f for p in self.participants for f in p.writes]
+        self.coupled_fields = coupled
+
+        initial = dict(initial or {})
+        read_only = sorted({f for p in self.participants for f in p.reads
+                            if f not in self.writer_of})
+        missing = [f for f in list(coupled) + read_only if f not in initial]
+        if missing:
+            raise ValueError(f"initial values missing for field(s) {missing}")
+        self._values = {f: np.array(v, dtype=np.float64) for f, v in initial.items()}
+        self.layout = FieldLayout(coupled, {f: self._values[f].shape for f in coupled})
+
+        self.convergence = (convergence or Convergence()).bind(
+            coupled, known=list(self.writer_of) + read_only)
+        self.acceleration = acceleration if acceleration is not None else ConstantRelaxation(1.0)
+        self.acceleration.bind(self.layout, self.reducer, self.convergence)
+        self.log = log
+        if log is not None:
+            log.open(coupled, names, rank=self.reducer.rank)
+        self._previous_x = None   # converged values of the step before (extrapolation)
+        self.steps_done = 0
+
+    def _participant(self, name):
+        if name not in self._by_name:
+            raise ValueError(f"unknown participant {name!r} in order")
+        return self._by_name[name]
+
+    # ---------------------------------------------------------------- data
+    @property
+    def values(self) -> dict:
+        """The current interface data ``{field: array}`` (after a step: the
+        data as written by the participants in its last iteration)."""
+        return self._values
+
+    # ------------------------------------------------------------- running
+    def _run(self, p: Participant, data, step, iteration, wall):
+        t0 = _time.perf_counter()
+        out = p(data)
+        wall[p.name] = wall.get(p.name, 0.0) + _time.perf_counter() - t0
+        bad = np.array([0 if np.all(np.isfinite(out[f])) else 1 for f in p.writes])
+        bad = self.reducer.max_int(bad)
+        if bad.any():
+            f = p.writes[int(np.nonzero(bad)[0][0])]
+            raise CouplingDiverged(
+                f"participant {p.name!r} returned NaN/Inf in field {f!r} "
+                f"(step {step}, iteration {iteration})",
+                step=step, iteration=iteration, field=f, participant=p.name)
+        for f in p.writes:
+            if f in self.layout.sizes and out[f].size != self.layout.sizes[f]:
+                raise ValueError(f"participant {p.name!r} returned {out[f].size} local "
+                                 f"entries of {f!r}, expected {self.layout.sizes[f]}")
+        return out
+
+    def _evaluate(self, x, step, iteration, wall):
+        data = dict(self._values)
+        data.update(self.layout.unpack(x))
+        for group in self.order:
+            outs = {}
+            for name in group:
+                outs.update(self._run(self._by_name[name], data, step, iteration, wall))
+            data.update(outs)
+        return data
+
+    def advance(self, step: int, time: float) -> StepReport:
+        """Run the coupling iterations of one step (time window).
+
+        Returns a :class:`StepReport`; raises :class:`CouplingDiverged` or
+        (``on_max_iterations="error"``) :class:`CouplingNotConverged`.  Log
+        rows of the iterations done so far are on disk when it raises.
+        """
+        conv = self.convergence
+        acc = self.acceleration
+        lay = self.layout
+        names = [p.name for p in self.participants]
+        report = StepReport(step=step, time=time,
+                            residuals={f: [] for f in lay.fields},
+                            relative_residuals={f: [] for f in lay.fields},
+                            wall_time={n: 0.0 for n in names})
+        for p in self.participants:
+            if p.on_step_begin is not None:
+                p.on_step_begin(step, time)
+        acc.begin_step()
+        x_n = lay.pack(self._values)      # last step's converged values
+        x = x_n.copy()
+        if self.extrapolation == 1 and self._previous_x is not None:
+            x = 2.0 * x_n - self._previous_x
+        first = None
+        data = None
+        try:
+            for k in range(conv.max_iterations):
+                wall = {n: 0.0 for n in names}
+                data = self._evaluate(x, step, k, wall)
+                xt = lay.pack(data)
+                r = xt - x
+                nr, nxt = lay.field_norms_many([r, xt], self.reducer)
+                if first is None:
+                    first = dict(nr)
+                for f in lay.fields:
+                    report.residuals[f].append(nr[f])
+                    report.relative_residuals[f].append(
+                        nr[f] / nxt[f] if nxt[f] > 0 else (0.0 if nr[f] == 0 else math.inf))
+                report.wall_time_iterations.append(wall)
+                for n in names:
+                    report.wall_time[n] += wall[n]
+                report.iterations = k + 1
+                row = {"step": step, "time": time, "iteration": k}
+                for f in lay.fields:
+                    row[f"res_abs:{f}"] = nr[f]
+                    row[f"res_rel:{f}"] = report.relative_residuals[f][-1]
+                for n in names:
+                    row[f"wall:{n}"] = wall[n]
+
+                bad = conv.diverged_field(nr, first)
+                if bad is not None:
+                    self._log_iteration(row, None, report)
+                    raise CouplingDiverged(
+                        f"coupling diverged in step {step}, iteration {k}: residual of "
+                        f"field {bad!r} is {nr[bad]:.3e} (first residual of the step "
+                        f"{first[bad]:.3e}, bound factor {conv.divergence_factor:g})",
+                        step=step, iteration=k, field=bad, residuals=nr)
+                acc.observe(x, xt, r)
+                done = all(conv.field_converged(nr, nxt).values())
+                if done and k + 1 >= conv.min_iterations:
+                    report.converged = True
+                    report.status = "converged"
+                    self._log_iteration(row, self._info_no_update(), report)
+                    break
+                if k + 1 == conv.max_iterations:
+                    self._log_iteration(row, self._info_no_update(), report)
+                    report.status = "max_iterations"
+                    if conv.on_max_iterations == "error":
+                        raise CouplingNotConverged(step, k, nr, conv.thresholds(nxt))
+                    logger.warning("coupling step %d not converged after %d iterations "
+                                   "(residuals %s); continuing", step, k + 1,
+                                   ", ".join(f"{f}: {v:.3e}" for f, v in nr.items()))
+                    break
+                x_new = acc.update()
+                self._log_iteration(row, acc.info(), report)
+                x = x_new
+        except CouplingDiverged:
+            report.status = "diverged"
+            self._log_step(report)
+            raise
+        except CouplingNotConverged:
+            report.status = "not_converged"
+            self._log_step(report)
+            raise
+        acc.end_step(report.converged)
+        self._values = data
+        self._previous_x = x_n if self.extrapolation == 1 else None
+        self.steps_done += 1
+        self._log_step(report)
+        for p in self.participants:
+            if p.on_step_end is not None:
+                p.on_step_end(step, time, report.converged)
+        return report
+
+    def _info_no_update(self):
+        info = dict(self.acceleration.info())
+        info.update(qn_used=0, omega=math.nan)
+        return info
+
+    def _log_iteration(self, row, info, report):
+        info = info or {"omega": math.nan, "qn_used": 0, "qn_filtered": 0, "qn_dropped": 0}
+        row.update(info)
+        report.qn_used.append(int(info["qn_used"]))
+        report.qn_filtered.append(int(info["qn_filtered"]))
+        report.qn_dropped.append(int(info["qn_dropped"]))
+        report.omega.append(float(info["omega"]))
+        if self.log is not None:
+            self.log.write_iteration(row)
+
+    def _log_step(self, report):
+        if self.log is None:
+            return
+        row = {"step": report.step, "time": report.time, "iterations": report.iterations,
+               "converged": report.converged, "status": report.status}
+        for f in self.layout.fields:
+            if report.residuals[f]:
+                row[f"res_abs:{f}"] = report.residuals[f][-1]
+        for n, t in report.wall_time.items():
+            row[f"wall:{n}"] = t
+        self.log.write_step(row)
+
+    # --------------------------------------------------------------- state
+    def state_dict(self) -> dict:
+        """This rank's restart state (call between steps): interface data,
+        extrapolation history, step count and the acceleration's memory.
+        Arrays are copies; the dict pickles."""
+        cp = lambda a: None if a is None else np.array(a, copy=True)  # noqa: E731
+        return {"version": _STATE_VERSION, "kind": self.kind,
+                "coupled_fields": list(self.coupled_fields),
+                "values": {f: cp(v) for f, v in self._values.items()},
+                "previous_x": cp(self._previous_x),
+                "steps_done": self.steps_done,
+                "acceleration": self.acceleration.state_dict()}
+
+    def load_state_dict(self, d: dict):
+        if d.get("version") != _STATE_VERSION:
+            raise ValueError(f"unsupported coupling state version {d.get('version')!r}")
+        if d["kind"] != self.kind or list(d["coupled_fields"]) != self.coupled_fields:
+            raise ValueError(f"state of a {d['kind']} scheme over {d['coupled_fields']} "
+                             f"loaded into a {self.kind} scheme over {self.coupled_fields}")
+        cp = lambda a: None if a is None else np.array(a, dtype=np.float64, copy=True)  # noqa
+        self._values = {f: cp(v) for f, v in d["values"].items()}
+        self._previous_x = cp(d["previous_x"])
+        self.steps_done = int(d["steps_done"])
+        self.acceleration.load_state_dict(d["acceleration"])
