@@ -1,0 +1,82 @@
+"""The ``partitioned`` command line: one entry point, one subcommand per job."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from partitioned.config import ConfigError, load_config
+from partitioned.scene import Scene
+
+
+def _config_args(p: argparse.ArgumentParser):
+    p.add_argument("config", help="scene configuration (TOML)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one configuration value (repeatable)")
+
+
+def _load(args):
+    cfg = load_config(args.config, args.overrides)
+    return cfg, Scene.from_config(cfg)
+
+
+def cmd_check(args) -> int:
+    _, scene = _load(args)
+    print(scene.describe())
+    return 0
+
+
+def _mesh(cfg, outdir: Path | None):
+    from mpi4py import MPI
+    from partitioned.geometry import build_mesh, format_report, mesh_report, write_mesh_outputs
+    geo = cfg["geometry"]
+    bundle = build_mesh(geo["generator"], geo["mode"], geo["dimensions"], geo["refinement"],
+                        geo["mesh_size"], geo["options"])
+    report = mesh_report(bundle)
+    if outdir is not None:
+        write_mesh_outputs(bundle, outdir)
+    if MPI.COMM_WORLD.rank == 0:
+        print(format_report(report))
+        if outdir is not None:
+            print(f"mesh written to {outdir}/ (mesh.xdmf, mesh.png, report.txt, report.json)")
+    return bundle
+
+
+def cmd_mesh(args) -> int:
+    cfg, scene = _load(args)
+    outdir = Path(args.output or Path(cfg["output"]["directory"]) / "mesh")
+    _mesh(cfg, outdir)
+    return 0
+
+
+def cmd_run(args) -> int:
+    cfg, scene = _load(args)
+    print(scene.describe())
+    outdir = Path(cfg["output"]["directory"])
+    _mesh(cfg, outdir / "mesh")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="partitioned", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("check", help="validate a scene and print what will be built")
+    _config_args(p)
+    p.set_defaults(func=cmd_check)
+    p = sub.add_parser("mesh", help="mesh a scene: XDMF, PNG picture and report")
+    _config_args(p)
+    p.add_argument("--output", help="directory (default: <output.directory>/mesh)")
+    p.set_defaults(func=cmd_mesh)
+    p = sub.add_parser("run", help="run a scene end to end")
+    _config_args(p)
+    p.set_defaults(func=cmd_run)
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"partitioned: configuration error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,420 @@
+"""Scene configuration: one TOML file describes one scene.
+
+The schema below is the single description of every section and key: its
+type, default, unit and the check it must pass. :func:`load_config` reads a
+file (plus ``--set section.key=value`` overrides), fills the defaults and
+validates everything *before* any meshing or assembly, so a typo or an
+impossible value costs milliseconds, not a factorisation. Errors are
+:class:`ConfigError` and name the offending key (and, for a misspelt one,
+the nearest valid key).
+"""
+from __future__ import annotations
+
+import copy
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from partitioned.parameters import TABLE as PARAMETER_TABLE
+
+
+class ConfigError(ValueError):
+    """A scene configuration is invalid; the message names the key."""
+
+
+# --------------------------------------------------------------- the schema
+@dataclass(frozen=True)
+class Key:
+    """One configuration key: accepted types, default, unit, doc, check."""
+    types: tuple
+    default: Any
+    doc: str
+    unit: str = ""
+    choices: tuple | None = None
+    check: Callable[[Any], str | None] | None = None
+
+
+def _positive(v):
+    return None if v > 0 else "must be > 0"
+
+
+def _non_negative(v):
+    return None if v >= 0 else "must be >= 0"
+
+
+def _open_unit(v):
+    return None if 0 < v < 1 else "must lie in (0, 1)"
+
+
+NUMBER = (int, float)
+AUTO_BOOL = (bool, str)  # true / false / "auto"
+
+GENERATORS = ("cns", "spinal_canal", "box", "channel")
+MODES = ("axisymmetric", "3d", "planar")
+QUANTITIES = ("icp", "foramen_magnum_flow", "level_flows", "level_pressures",
+              "absorption", "injection", "dura_displacement", "cord_displacement",
+              "volumes")
+
+# Which regions/boundaries each generator provides, so that inconsistent
+# scenes are refused before meshing. Options may remove some (see _regions).
+GENERATOR_REGIONS = {
+    "cns": {"fluid", "porous", "dura", "cranial_sas", "spinal_sas", "parenchyma",
+            "injection", "absorption", "rigid_wall"},
+    "spinal_canal": {"fluid", "porous", "dura", "spinal_sas"},
+    "box": {"fluid", "porous", "spinal_sas"},
+    "channel": {"fluid", "spinal_sas"},
+}
+
+# Physical checks on Table 1 parameters (all SI).
+_PARAMETER_CHECKS = {
+    "fluid_density": _positive, "fluid_viscosity": _positive,
+    "parenchyma_youngs_modulus": _positive, "brain_stem_youngs_modulus": _positive,
+    "spinal_cord_youngs_modulus": _positive,
+    "tissue_poisson_ratio": lambda v: None if -1 < v < 0.5 else "must lie in (-1, 0.5)",
+    "biot_coefficient": lambda v: None if 0 < v <= 1 else "must lie in (0, 1]",
+    "storage_coefficient": _non_negative,
+    "permeability": _positive,
+    "slip_rate_coefficient": _non_negative,
+    "dura_density": _positive, "dura_youngs_modulus": _positive,
+    # the seed's plane-stress membrane uses nu^d = 0.5, which stays finite
+    "dura_poisson_ratio": lambda v: None if -1 < v <= 0.5 else "must lie in (-1, 0.5]",
+    "dura_thickness": _positive, "dura_shear_correction": _positive,
+    "trabecula_radius": _positive, "trabecular_volume_fraction": _open_unit,
+    "trabecular_stiffness": _non_negative, "spinal_microstructure_stiffness": _non_negative,
+    "epidural_fat_youngs_modulus": _non_negative, "epidural_fat_thickness": _positive,
+    "absorption_coefficient": _non_negative,
+    "absorption_threshold": lambda v: None,  # nan = measured from the physiological cycle
+    "rest_pressure": lambda v: None,
+    "injection_volume": _non_negative, "injection_duration": _positive,
+    "injection_start": _non_negative,
+}
+
+SCHEMA: dict[str, dict[str, Key]] = {
+    "scene": {
+        "name": Key((str,), "unnamed", "short name of the scene"),
+        "description": Key((str,), "", "what the scene is for"),
+    },
+    "geometry": {
+        "generator": Key((str,), "cns", "mesh generator", choices=GENERATORS),
+        "mode": Key((str,), "axisymmetric", "geometry mode", choices=MODES),
+        "refinement": Key((int,), 0, "refinement level (each halves the mesh size)",
+                          check=lambda v: None if -2 <= v <= 6 else "must lie in [-2, 6]"),
+        "mesh_size": Key(NUMBER, 1.0, "factor on the generator's mesh size", check=_positive),
+        "dimensions": Key((dict,), {}, "overrides of the generator's dimensions", unit="m"),
+        "options": Key((dict,), {}, "generator options (e.g. ends = 'open')"),
+    },
+    "physics": {
+        "fluid": Key((bool,), True, "CSF subsolver (unsteady Stokes-Brinkman)"),
+        "poroelastic": Key((bool,), True, "tissue subsolver (three-field Biot); "
+                           "false = rigid tissue: Sigma becomes a no-slip wall"),
+        "dura": Key((bool,), True, "spinal dura membrane subsolver; false = rigid dura"),
+        "trabecular_resistance": Key(AUTO_BOOL, "auto", "Brinkman drag of the cranial trabeculae"),
+        "winkler_supports": Key(AUTO_BOOL, "auto", "elastic supports f^W on Sigma"),
+        "blood_inflow": Key(AUTO_BOOL, "auto", "cardiac ISF source g in the parenchyma"),
+        "injection": Key((bool,), False, "intrathecal injection source in Omega^{f,injt}"),
+        "absorption_valve": Key((bool,), False, "one-way absorption sink in Omega^{f,absp}"),
+    },
+    "parameters": {name: Key(NUMBER, entry[0], entry[3], unit=entry[1],
+                             check=_PARAMETER_CHECKS[name])
+                   for name, entry in PARAMETER_TABLE.items()},
+    "time": {
+        "dt": Key(NUMBER, 0.0125, "time step", unit="s", check=_positive),
+        "start_time": Key(NUMBER, 0.0, "initial time", unit="s"),
+        "end_time": Key(NUMBER, math.nan, "final time (nan: use cycles)", unit="s"),
+        "cycles": Key(NUMBER, 1, "number of cardiac cycles when end_time is nan", check=_positive),
+        "cycle_period": Key(NUMBER, 1.0, "cardiac period", unit="s", check=_positive),
+        "periodicity_tolerance": Key(NUMBER, 0.01, "relative cycle-to-cycle change "
+                                     "accepted as periodic", check=_positive),
+    },
+    "solver": {
+        "kind": Key((str,), "partitioned", "how each step is solved",
+                    choices=("monolithic", "partitioned")),
+        "scheme": Key((str,), "serial", "partitioned scheme: serial = Gauss-Seidel, "
+                      "parallel = Jacobi", choices=("serial", "parallel")),
+        "relative_tolerance": Key(NUMBER, 1e-8, "coupling tolerance relative to each "
+                                  "field's size", check=_positive),
+        "absolute_tolerance": Key((dict,), {}, "absolute floor per kind of field: "
+                                  "pressure [Pa], velocity [m/s], force [N], flow_rate [m^3/s]"),
+        "min_iterations": Key((int,), 1, "minimum coupling iterations per step", check=_positive),
+        "max_iterations": Key((int,), 50, "maximum coupling iterations per step", check=_positive),
+        "on_max_iterations": Key((str,), "error", "what to do when a step does not converge",
+                                 choices=("error", "warn")),
+        "divergence_factor": Key(NUMBER, 1e6, "residual growth over the step's first "
+                                 "residual taken as divergence", check=lambda v: None if v > 1 else "must be > 1"),
+        "acceleration": Key((dict,), {}, "acceleration section (type, omega, ...)"),
+        "petsc_options": Key((dict,), {}, "PETSc options passed to every subsolver's KSP"),
+    },
+    "output": {
+        "directory": Key((str,), "results/{name}", "where results are written"),
+        "field_interval": Key((int,), 0, "write fields every N steps (0: never)",
+                              check=_non_negative),
+        "quantities": Key((list,), list(QUANTITIES), "quantities of interest to record"),
+    },
+}
+
+ACCELERATION_SCHEMA: dict[str, Key] = {
+    "type": Key((str,), "iqn-ils", "acceleration", choices=("constant", "aitken", "iqn-ils")),
+    "omega": Key(NUMBER, 0.5, "constant relaxation factor, Aitken's first factor, "
+                 "IQN-ILS's first-iteration relaxation", check=lambda v: None if 0 < v <= 2 else "must lie in (0, 2]"),
+    "max_omega": Key(NUMBER, 1.0, "bound on Aitken's factor", check=_positive),
+    "reuse": Key((int,), 8, "IQN-ILS: past steps whose columns are reused (q)", check=_non_negative),
+    "max_columns": Key((int,), 100, "IQN-ILS: cap on the columns kept", check=_positive),
+    "filter": Key((str,), "QR2", "IQN-ILS: filter of nearly dependent columns",
+                  choices=("QR1", "QR2", "none")),
+    "filter_threshold": Key(NUMBER, 1e-2, "IQN-ILS: filter threshold (relative)", check=_positive),
+    "scaling": Key((str,), "residual", "IQN-ILS: per-field scaling of the interface vector",
+                   choices=("residual", "value", "none")),
+}
+ABSOLUTE_TOLERANCE_DEFAULTS = {"pressure": 1e-8, "velocity": 1e-14, "force": 1e-12,
+                               "flow_rate": 1e-16}
+
+
+# ------------------------------------------------------------- validation
+def _nearest(name: str, valid) -> str:
+    close = difflib.get_close_matches(name, list(valid), n=1, cutoff=0.5)
+    return f"; did you mean {close[0]!r}?" if close else f"; valid keys: {', '.join(sorted(valid))}"
+
+
+def _check_value(where: str, key: Key, value):
+    if isinstance(value, bool) and bool not in key.types and key.types != AUTO_BOOL:
+        raise ConfigError(f"{where} must be {_type_names(key.types)}, not a boolean")
+    if not isinstance(value, key.types):
+        raise ConfigError(f"{where} must be {_type_names(key.types)}, "
+                          f"got {type(value).__name__} {value!r}")
+    if key.types == AUTO_BOOL and isinstance(value, str) and value != "auto":
+        raise ConfigError(f"{where} must be true, false or \"auto\", got {value!r}")
+    if key.choices is not None and value not in key.choices:
+        raise ConfigError(f"{where} = {value!r} is not one of {', '.join(map(repr, key.choices))}"
+                          + _nearest(str(value), key.choices).replace("valid keys", "choices"))
+    if isinstance(value, float) and math.isnan(value):
+        if not (isinstance(key.default, float) and math.isnan(key.default)):
+            raise ConfigError(f"{where} is nan")
+        return  # nan is this key's "not set"
+    if key.check is not None and not isinstance(value, (dict, list, str)):
+        problem = key.check(value)
+        if problem:
+            unit = f" {key.unit}" if key.unit else ""
+            raise ConfigError(f"{where} = {value!r}{unit} {problem}")
+
+
+def _type_names(types) -> str:
+    names = {int: "an integer", float: "a number", str: "a string", bool: "a boolean",
+             dict: "a table", list: "a list"}
+    if types == NUMBER:
+        return "a number"
+    if types == AUTO_BOOL:
+        return "true, false or \"auto\""
+    return " or ".join(names[t] for t in types)
+
+
+def _fill_section(where: str, schema: dict[str, Key], given: dict) -> dict:
+    if not isinstance(given, dict):
+        raise ConfigError(f"[{where}] must be a table")
+    for name in given:
+        if name not in schema:
+            raise ConfigError(f"unknown key {where}.{name}" + _nearest(name, schema))
+    out = {}
+    for name, key in schema.items():
+        value = given.get(name, copy.deepcopy(key.default))
+        if key.types == NUMBER and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        _check_value(f"{where}.{name}", key, value)
+        out[name] = value
+    return out
+
+
+def validate(raw: dict) -> dict:
+    """Fill defaults and check a raw config dict; returns the resolved dict."""
+    if not isinstance(raw, dict):
+        raise ConfigError("a configuration must be a table")
+    for section in raw:
+        if section not in SCHEMA:
+            raise ConfigError(f"unknown section [{section}]" + _nearest(section, SCHEMA))
+    cfg = {section: _fill_section(section, schema, raw.get(section, {}))
+           for section, schema in SCHEMA.items()}
+    cfg["solver"]["acceleration"] = _fill_section(
+        "solver.acceleration", ACCELERATION_SCHEMA, cfg["solver"]["acceleration"])
+    tol = cfg["solver"]["absolute_tolerance"]
+    for kind, value in tol.items():
+        if kind not in ABSOLUTE_TOLERANCE_DEFAULTS:
+            raise ConfigError(f"unknown key solver.absolute_tolerance.{kind}"
+                              + _nearest(kind, ABSOLUTE_TOLERANCE_DEFAULTS))
+        _check_value(f"solver.absolute_tolerance.{kind}", Key(NUMBER, 0.0, "", check=_positive), value)
+    cfg["solver"]["absolute_tolerance"] = {**ABSOLUTE_TOLERANCE_DEFAULTS,
+                                           **{k: float(v) for k, v in tol.items()}}
+    _check_geometry(cfg)
+    _check_time(cfg)
+    _check_output(cfg)
+    _resolve_physics(cfg)
+    cfg["output"]["directory"] = cfg["output"]["directory"].format(name=cfg["scene"]["name"])
+    return cfg
+
+
+def _check_geometry(cfg):
+    geo = cfg["geometry"]
+    if geo["generator"] == "cns" and geo["mode"] == "planar":
+        raise ConfigError("geometry.mode = 'planar' is not available for the cns generator "
+                          "(use 'axisymmetric' or '3d')")
+    for name, value in geo["dimensions"].items():
+        if isinstance(value, bool) or not isinstance(value, NUMBER):
+            raise ConfigError(f"geometry.dimensions.{name} must be a number [m], got {value!r}")
+        if value < 0:
+            raise ConfigError(f"geometry.dimensions.{name} = {value!r} m must be >= 0")
+    try:
+        from partitioned.geometry import default_dimensions
+    except ImportError:  # geometry package not importable: checked at meshing time
+        return
+    valid = default_dimensions(geo["generator"])
+    for name in geo["dimensions"]:
+        if name not in valid:
+            raise ConfigError(f"unknown key geometry.dimensions.{name} for generator "
+                              f"{geo['generator']!r}" + _nearest(name, valid))
+
+
+def _check_time(cfg):
+    t = cfg["time"]
+    if not math.isnan(t["end_time"]) and t["end_time"] <= t["start_time"]:
+        raise ConfigError(f"time.end_time = {t['end_time']} s must be after "
+                          f"time.start_time = {t['start_time']} s")
+    if t["dt"] > end_time(cfg) - t["start_time"]:
+        raise ConfigError(f"time.dt = {t['dt']} s is longer than the simulated interval")
+
+
+def _check_output(cfg):
+    for q in cfg["output"]["quantities"]:
+        if q not in QUANTITIES:
+            raise ConfigError(f"unknown quantity {q!r} in output.quantities" + _nearest(q, QUANTITIES))
+
+
+def end_time(cfg) -> float:
+    t = cfg["time"]
+    if not math.isnan(t["end_time"]):
+        return t["end_time"]
+    return t["start_time"] + t["cycles"] * t["cycle_period"]
+
+
+def available_regions(cfg) -> set[str]:
+    """Regions the configured generator provides (before any meshing)."""
+    geo = cfg["geometry"]
+    regions = set(GENERATOR_REGIONS[geo["generator"]])
+    opts = geo["options"]
+    if geo["generator"] == "box":
+        dims = geo["dimensions"]
+        if dims.get("fluid_height", 1.0) == 0:
+            regions -= {"fluid", "spinal_sas"}
+        if dims.get("porous_height", 1.0) == 0:
+            regions.discard("porous")
+        if opts.get("fluid_region") == "cranial_sas":
+            regions = (regions - {"spinal_sas"}) | {"cranial_sas", "rigid_wall"}
+    return regions
+
+
+def _resolve_physics(cfg):
+    """Turn "auto" switches into booleans and refuse inconsistent scenes."""
+    phys, regions = cfg["physics"], available_regions(cfg)
+    gen = cfg["geometry"]["generator"]
+    left_out = []
+    for sub, region in (("fluid", "fluid"), ("poroelastic", "porous"), ("dura", "dura")):
+        if phys[sub] and region not in regions:
+            raise ConfigError(f"physics.{sub} = true but generator {gen!r} has no {region} region")
+    if phys["dura"] and not phys["fluid"]:
+        raise ConfigError("physics.dura = true needs physics.fluid = true: the dura is loaded "
+                          "by the CSF (a dura without fluid has nothing to couple to)")
+    if not (phys["fluid"] or phys["poroelastic"] or phys["dura"]):
+        raise ConfigError("the scene switches every subsolver off (physics.fluid, "
+                          "physics.poroelastic, physics.dura)")
+    needs = {  # term: (subsolver it belongs to, region it needs)
+        "trabecular_resistance": ("fluid", "cranial_sas"),
+        "winkler_supports": ("poroelastic", "porous"),
+        "blood_inflow": ("poroelastic", "parenchyma"),
+        "injection": ("fluid", "injection"),
+        "absorption_valve": ("fluid", "absorption"),
+    }
+    for term, (sub, region) in needs.items():
+        value = phys[term]
+        ok = phys[sub] and region in regions
+        if value == "auto":
+            phys[term] = ok
+            if not ok:
+                left_out.append(f"{term} (no {region} region)" if phys[sub]
+                                else f"{term} ({sub} subsolver off)")
+        elif value and not ok:
+            why = (f"physics.{sub} is false" if not phys[sub]
+                   else f"generator {gen!r} has no {region} region")
+            what = {"absorption_valve": "the absorption valve needs a cranial SAS absorption region",
+                    "injection": "the injection site must lie in the spinal SAS"}.get(term, term)
+            raise ConfigError(f"physics.{term} = true is inconsistent: {what}, but {why}")
+    if phys["injection"] and gen == "cns":
+        dims = cfg["geometry"]["dimensions"]
+        depth = dims.get("injection_depth")
+        length = dims.get("spinal_length")
+        if depth is not None:
+            from partitioned.geometry import default_dimensions
+            length = length if length is not None else default_dimensions("cns").get("spinal_length")
+            if length is not None and not 0 < depth < length:
+                raise ConfigError(f"geometry.dimensions.injection_depth = {depth} m puts the injection "
+                                  f"site outside the spinal SAS (0 .. {length} m below the foramen magnum)")
+    enclosed = (phys["fluid"] and not phys["poroelastic"]
+                and cfg["geometry"]["options"].get("ends", "closed") != "open")
+    if enclosed and gen in ("cns", "spinal_canal") and phys["dura"] \
+            and cfg["solver"]["kind"] == "partitioned":
+        raise ConfigError("rigid tissue in a closed geometry with a Dirichlet-Neumann dura coupling: "
+                          "the fluid subproblem is fully enclosed by velocity data (incompressibility "
+                          "dilemma) and cannot be solved alone; use geometry.options.ends = 'open' "
+                          "or solver.kind = 'monolithic'")
+    if enclosed and not phys["dura"] and gen in ("cns", "spinal_canal"):
+        raise ConfigError("the CSF is enclosed by rigid walls everywhere (physics.poroelastic = false, "
+                          "physics.dura = false, closed ends): its pressure is undetermined")
+    subs = [s for s in ("fluid", "poroelastic", "dura") if phys[s]]
+    if cfg["solver"]["kind"] == "partitioned" and len(subs) < 2:
+        raise ConfigError(f"solver.kind = 'partitioned' needs at least two subsolvers, this scene "
+                          f"has only {subs[0]}; use solver.kind = 'monolithic'")
+    cfg["_left_out"] = left_out
+
+
+# ---------------------------------------------------------------- loading
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``section.key=value`` -> (path, value); the value is read as TOML
+    (numbers, booleans, strings, arrays), a bare word as a string."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected section.key=value")
+    path, value = text.split("=", 1)
+    keys = path.strip().split(".")
+    if len(keys) < 2 or not all(keys):
+        raise ConfigError(f"--set {text!r}: the key must be section.key (e.g. time.dt=0.01)")
+    try:
+        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value.strip()
+    return keys, parsed
+
+
+def apply_overrides(raw: dict, overrides) -> dict:
+    raw = copy.deepcopy(raw)
+    for text in overrides or ():
+        keys, value = parse_override(text)
+        node = raw
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {text!r}: {k} is not a table")
+        node[keys[-1]] = value
+    return raw
+
+
+def load_config(path: str | Path | None = None, overrides=(), raw: dict | None = None) -> dict:
+    """Read, override and validate a scene; ``raw`` instead of a file for tests."""
+    if raw is None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"no such config file: {path}")
+        try:
+            raw = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
+    cfg = validate(apply_overrides(raw, overrides))
+    cfg["_source"] = str(path) if path else "<dict>"
+    return cfg

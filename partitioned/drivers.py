@@ -1,0 +1,51 @@
+"""Time functions that drive a scene.
+
+The cardiac driver is the seed's net blood inflow into the cranium (Appendix
+"Net volumetric blood inflow rate waveform"): a zero-mean 10-mode Fourier
+series with period T = 1 s, coefficients in mL/s.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+ML = 1.0e-6  # m^3 per mL
+
+#: (a_i, b_i) [mL/s], i = 1..10, from the seed's Table of Fourier coefficients
+BLOOD_INFLOW_COEFFICIENTS = np.array([
+    (1.008215143966994901e+00, 3.787753451108464105e+00),
+    (-7.521266158330649887e-01, 2.232640605779177349e+00),
+    (-8.586527995796720916e-01, -6.299092534259220884e-01),
+    (-7.065404791857486089e-01, -4.959180340725628184e-01),
+    (1.154078611129339436e-01, -5.773618472861138571e-01),
+    (2.081760182478301999e-01, 3.753691557808264179e-02),
+    (8.410528156592810944e-03, 2.553747820668448298e-02),
+    (3.487466385732233221e-02, -1.399880099510104969e-02),
+    (2.907814295856339726e-02, 2.452296492753268353e-02),
+    (1.056115396522858774e-02, 6.512830110700565456e-02),
+])
+CARDIAC_PERIOD = 1.0  # s
+
+
+def blood_inflow_ml(t, period: float = CARDIAC_PERIOD):
+    """Net blood inflow rate Q^blood(t) [mL/s]."""
+    t = np.asarray(t, dtype=float)
+    w = 2.0 * np.pi / period
+    i = np.arange(1, 11)
+    phase = np.multiply.outer(t, i) * w
+    a, b = BLOOD_INFLOW_COEFFICIENTS.T
+    return np.cos(phase) @ a + np.sin(phase) @ b
+
+
+def blood_inflow(t, period: float = CARDIAC_PERIOD):
+    """Net blood inflow rate Q^blood(t) [m^3/s]."""
+    return blood_inflow_ml(t, period) * ML
+
+
+def cumulative_blood_inflow_ml(t, period: float = CARDIAC_PERIOD):
+    """Exact integral of Q^blood from 0 to t [mL]."""
+    t = np.asarray(t, dtype=float)
+    w = 2.0 * np.pi / period
+    i = np.arange(1, 11)
+    phase = np.multiply.outer(t, i) * w
+    a, b = BLOOD_INFLOW_COEFFICIENTS.T
+    return np.sin(phase) @ (a / (i * w)) + (1.0 - np.cos(phase)) @ (b / (i * w))

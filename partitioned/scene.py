@@ -1,0 +1,95 @@
+"""A scene: what a validated configuration will build, and what it leaves out.
+
+Data flows one way: config -> :class:`Scene` -> mesh and submeshes ->
+subsolvers -> coupler -> outputs. The scene decides, before any meshing,
+which subsolvers exist, which terms each carries and what every boundary
+becomes when a neighbour is absent (rigid tissue: Sigma is a no-slip wall;
+rigid dura: Gamma^d is a no-slip wall).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from partitioned import parameters as P
+from partitioned.config import end_time
+
+SUBSOLVERS = ("fluid", "poroelastic", "dura")
+
+
+@dataclass
+class Scene:
+    cfg: dict
+    subsolvers: list[str] = field(default_factory=list)
+    terms: dict[str, bool] = field(default_factory=dict)
+    walls: list[str] = field(default_factory=list)
+    couplings: list[str] = field(default_factory=list)
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> "Scene":
+        phys = cfg["physics"]
+        scene = cls(cfg=cfg)
+        scene.subsolvers = [s for s in SUBSOLVERS if phys[s]]
+        scene.terms = {k: bool(phys[k]) for k in ("trabecular_resistance", "winkler_supports",
+                                                   "blood_inflow", "injection", "absorption_valve")}
+        if phys["fluid"] and phys["poroelastic"]:
+            scene.couplings.append("Sigma: fluid <-> poroelastic (pore pressure, solid velocity "
+                                   "-> fluid; fluid velocity -> poroelastic)")
+        elif phys["fluid"]:
+            scene.walls.append("Sigma (tissue surface) is a rigid no-slip wall")
+        elif phys["poroelastic"]:
+            scene.walls.append("Sigma (tissue surface) is drained at rest pressure, "
+                               "free of CSF traction")
+        if phys["fluid"] and phys["dura"]:
+            scene.couplings.append("Gamma^d: dura velocity -> fluid (Dirichlet); fluid reaction "
+                                   "force -> dura (Neumann)")
+        elif phys["fluid"] and cfg["geometry"]["generator"] in ("cns", "spinal_canal"):
+            scene.walls.append("Gamma^d (spinal dura) is a rigid no-slip wall")
+        if scene.terms["absorption_valve"]:
+            scene.couplings.append("absorption valve (0D): mean CSF pressure in Omega^{f,absp} "
+                                   "-> valve flow rate -> fluid sink")
+        return scene
+
+    @property
+    def participants(self) -> list[str]:
+        """Coupling participants in the serial scheme's order."""
+        extra = ["absorption_valve"] if self.terms["absorption_valve"] else []
+        return self.subsolvers + extra
+
+    def describe(self) -> str:
+        """Human-readable summary for ``partitioned check``."""
+        cfg = self.cfg
+        geo, t, sol = cfg["geometry"], cfg["time"], cfg["solver"]
+        dims = ", ".join(f"{k}={v:g} m" for k, v in geo["dimensions"].items()) or "defaults"
+        lines = [f"scene {cfg['scene']['name']!r} ({cfg.get('_source', '')})",
+                 f"  geometry : {geo['generator']} ({geo['mode']}), refinement {geo['refinement']}, "
+                 f"mesh size x{geo['mesh_size']:g}; dimensions: {dims}",
+                 f"  subsolvers: {', '.join(self.subsolvers)}"]
+        on = [k for k, v in self.terms.items() if v]
+        lines.append(f"  terms on : {', '.join(on) or 'none'}")
+        off = [k for k, v in self.terms.items() if not v]
+        reasons = {r.split(' ')[0]: r for r in cfg.get("_left_out", [])}
+        lines.append("  left out : " + (", ".join(reasons.get(k, k) for k in off) or "nothing"))
+        for s in SUBSOLVERS:
+            if s not in self.subsolvers:
+                lines.append(f"  left out : {s} subsolver")
+        for c in self.couplings:
+            lines.append(f"  coupling : {c}")
+        for w in self.walls:
+            lines.append(f"  boundary : {w}")
+        n_steps = round((end_time(cfg) - t["start_time"]) / t["dt"])
+        lines.append(f"  time     : dt = {t['dt']:g} s, {t['start_time']:g} .. {end_time(cfg):g} s "
+                     f"({n_steps} steps)")
+        if sol["kind"] == "partitioned":
+            acc = sol["acceleration"]
+            lines.append(f"  solver   : partitioned, {sol['scheme']} Dirichlet-Neumann, {acc['type']} "
+                         f"(omega {acc['omega']:g}), rtol {sol['relative_tolerance']:g}, "
+                         f"iterations {sol['min_iterations']}..{sol['max_iterations']} "
+                         f"(on max: {sol['on_max_iterations']})")
+        else:
+            lines.append("  solver   : monolithic (one MUMPS factorisation per dt)")
+        par = cfg["parameters"]
+        changed = [f"{k}={v:g} {P.TABLE[k][1]}" for k, v in par.items()
+                   if not (v == P.DEFAULTS[k] or (v != v and P.DEFAULTS[k] != P.DEFAULTS[k]))]
+        lines.append("  parameters: Table 1 defaults" + (f", except {', '.join(changed)}" if changed else ""))
+        lines.append(f"  output   : {cfg['output']['directory']}")
+        return "\n".join(lines)
