@@ -21,6 +21,13 @@ logger = logging.getLogger("couplers")
 _STATE_VERSION = 1
 
 
+def _readonly(a):
+    """A read-only view: participants must not modify the data they read."""
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
 @dataclass
 class StepReport:
     """What happened in one coupling step (time window).
@@ -155,6 +162,18 @@ class CouplingScheme:
         missing = [f for f in list(coupled) + read_only if f not in initial]
         if missing:
             raise ValueError(f"initial values missing for field(s) {missing}")
+        if kind == "serial":
+            # a later group reading a field written in its own or a later
+            # group sees the previous iteration's value: it needs a start value
+            available = set(initial) | set(coupled)
+            for g in self.order:
+                for n in g:
+                    for f in self._by_name[n].reads:
+                        if f not in available:
+                            raise ValueError(
+                                f"participant {n!r} reads {f!r} before it is written in "
+                                f"an iteration; give it an initial value or reorder")
+                available |= {f for n in g for f in self._by_name[n].writes}
         self._values = {f: np.array(v, dtype=np.float64) for f, v in initial.items()}
         self.layout = FieldLayout(coupled, {f: self._values[f].shape for f in coupled})
 
@@ -204,8 +223,9 @@ class CouplingScheme:
         data.update(self.layout.unpack(x))
         for group in self.order:
             outs = {}
+            view = {f: _readonly(a) for f, a in data.items()}
             for name in group:
-                outs.update(self._run(self._by_name[name], data, step, iteration, wall))
+                outs.update(self._run(self._by_name[name], view, step, iteration, wall))
             data.update(outs)
         return data
 
@@ -215,6 +235,10 @@ class CouplingScheme:
         Returns a :class:`StepReport`; raises :class:`CouplingDiverged` or
         (``on_max_iterations="error"``) :class:`CouplingNotConverged`.  Log
         rows of the iterations done so far are on disk when it raises.
+        After a raise :attr:`values` still hold the previous step's data, but
+        the acceleration has seen the failed iterations: to retry the step
+        (e.g. with a smaller time step) load a :meth:`state_dict` taken
+        before it.
         """
         conv = self.convergence
         acc = self.acceleration

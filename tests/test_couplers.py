@@ -92,6 +92,11 @@ class LinearSystem:
 SPEC3 = [("fluid", ["p", "ud"], ["vf", "t"]), ("porous", ["vf"], ["p"]), ("dura", ["t"], ["ud"])]
 SIZES3 = {"vf": 40, "t": 25, "p": 30, "ud": 20}
 SCALES3 = {"vf": 1e-6, "t": 1e2, "p": 1e3, "ud": 1e-5}   # m/s, Pa, Pa, m/s
+# a 0D participant (valve: one outflow rate 'q', owned by rank 0 only under MPI)
+SPEC4 = [("fluid", ["p", "ud", "q"], ["vf", "t"]), ("porous", ["vf"], ["p"]),
+         ("dura", ["t"], ["ud"]), ("valve", ["vf"], ["q"])]
+SIZES4 = dict(SIZES3, q=1)
+SCALES4 = dict(SCALES3, q=1e-8)                          # m^3/s
 SPEC2 = [("fluid", ["p"], ["vf"]), ("porous", ["vf"], ["p"])]
 SIZES2 = {"vf": 40, "p": 30}
 SCALES2 = {"vf": 1e-6, "p": 1e3}
@@ -157,9 +162,11 @@ ACCELERATIONS = {
 # --------------------------------------------------------------------------- tests
 @pytest.mark.parametrize("kind", ["serial", "parallel"])
 @pytest.mark.parametrize("acc", sorted(ACCELERATIONS))
-@pytest.mark.parametrize("n_part", [2, 3])
+@pytest.mark.parametrize("n_part", [2, 3, 4])
 def test_converges_to_exact_solution(kind, acc, n_part):
-    if n_part == 3:
+    if n_part == 4:
+        system = random_system(SPEC4, SIZES4, SCALES4, seed=4, time_varying=True)
+    elif n_part == 3:
         system = random_system(SPEC3, SIZES3, SCALES3, seed=3, time_varying=True)
     else:
         system = random_system(SPEC2, SIZES2, SCALES2, seed=2, time_varying=True)
@@ -174,6 +181,30 @@ def test_converges_to_exact_solution(kind, acc, n_part):
         # factor > 10 of margin and still fails for any wrong fixed point.
         err = rel_err(sch.values, system.exact(t))
         assert max(err.values()) < 1e-8, err
+
+
+def test_aitken_omega_carried_over_steps():
+    system = random_system(SPEC3, SIZES3, SCALES3, strength=0.9, seed=47, time_varying=True)
+    acc = Aitken(initial_omega=0.4, max_omega=0.8)
+    sch = scheme_for(system, "serial", acc)
+    r0 = sch.advance(0, 0.0)
+    r1 = sch.advance(1, 0.5)
+    assert r0.omega[0] == 0.4
+    last = [w for w in r0.omega if not np.isnan(w)][-1]
+    # ω of the first iteration of step 1 is the last ω of step 0 (capped, signed)
+    assert r1.omega[0] == np.copysign(min(abs(last), 0.8), last)
+    assert all(abs(w) <= 0.8 for w in r0.omega + r1.omega if not np.isnan(w))
+
+
+def test_extrapolation_starts_from_linear_prediction():
+    system = random_system(SPEC3, SIZES3, SCALES3, strength=0.5, seed=53, time_varying=True)
+    its = {}
+    for ex in (0, 1):
+        sch = scheme_for(system, "serial", IQNILS(0.5), extrapolation=ex,
+                         conv=Convergence(1e-8, 0.0, max_iterations=100))
+        its[ex] = [sch.advance(k, 0.05 * k).iterations for k in range(6)]
+        assert max(rel_err(sch.values, system.exact(0.25)).values()) < 1e-6
+    assert sum(its[1][2:]) < sum(its[0][2:]), its
 
 
 def test_gauss_seidel_divergent_system_diverges_with_constant_relaxation():
@@ -400,6 +431,9 @@ def test_configuration_errors():
     with pytest.raises(ValueError, match="written by both"):
         CouplingScheme(ps + [Participant("x", ["p"], ["ud"], lambda d: d)], comm=SELF,
                        initial=system.initial())
+    with pytest.raises(ValueError, match="reads 'vf' before it is written"):
+        CouplingScheme(ps, comm=SELF, initial={"t": np.zeros(25)},
+                       order=[["dura"], ["porous"], ["fluid"]])
     with pytest.raises(ValueError, match="unknown fields"):
         CouplingScheme(ps, comm=SELF, initial=system.initial(),
                        convergence=Convergence(relative={"*": 1e-6, "nope": 1.0}))
@@ -422,51 +456,53 @@ import numpy as np
 from mpi4py import MPI
 sys.path.insert(0, {repo!r})
 sys.path.insert(0, {tests!r})
-from test_couplers import random_system, SPEC3, SIZES3, SCALES3
+from test_couplers import random_system, SPEC3, SIZES3, SCALES3, SPEC4, SIZES4, SCALES4
 from couplers import CouplingScheme, Convergence, IQNILS, Aitken, Participant
 
 comm = MPI.COMM_WORLD
 rank, size = comm.Get_rank(), comm.Get_size()
-system = random_system(SPEC3, SIZES3, SCALES3, strength=0.8, seed=43, time_varying=True)
+
 
 def split(n):
-    # uneven contiguous split (rank 0 owns more), so the test sees ragged blocks
-    cuts = np.linspace(0, n, size + 1) ** 1.0
+    # uneven contiguous split (rank 0 owns more; a size-1 field only on rank 0)
     cuts = np.round(np.sqrt(np.linspace(0, 1, size + 1)) * n).astype(int)
     return slice(cuts[rank], cuts[rank + 1])
 
-own = {{f: split(n) for f, n in SIZES3.items()}}
 
-def distributed(reads, writes):
-    full = system.solve_fn(reads, writes)
-    def solve(data):
-        glob = {{f: np.concatenate(comm.allgather(data[f])) for f in reads}}
-        out = full(glob)
-        return {{f: out[f][own[f]] for f in writes}}
-    return solve
-
-def run(comm_, parts_factory, acc, local):
-    ps = parts_factory()
-    init = {{f: np.zeros(SIZES3[f])[local[f]] for f in SIZES3}}
-    sch = CouplingScheme(ps, kind="serial", acceleration=acc, comm=comm_, initial=init,
+def run(system, sizes, comm_, parts, acc, local):
+    init = {{f: np.zeros(sizes[f])[local[f]] for f in sizes}}
+    sch = CouplingScheme(parts, kind="serial", acceleration=acc, comm=comm_, initial=init,
                          convergence=Convergence(1e-10, 0.0, max_iterations=100))
     its = [sch.advance(k, 0.25 * k).iterations for k in range(3)]
     return sch.values, its
 
-def dist_parts():
+
+def dist_parts(system, spec, own):
+    def distributed(reads, writes):
+        full = system.solve_fn(reads, writes)
+        def solve(data):
+            glob = {{f: np.concatenate(comm.allgather(data[f])) for f in reads}}
+            out = full(glob)
+            return {{f: out[f][own[f]] for f in writes}}
+        return solve
     begin = lambda step, time: setattr(system, "t", time)
     return [Participant(n, r, w, distributed(r, w), on_step_begin=begin if i == 0 else None)
-            for i, (n, r, w) in enumerate(SPEC3)]
+            for i, (n, r, w) in enumerate(spec)]
+
 
 result = {{}}
-for name, make in (("iqn", lambda: IQNILS(0.5, reuse=1)), ("aitken", lambda: Aitken(0.5, 1.5))):
-    vals, its = run(comm, dist_parts, make(), own)
-    gathered = {{f: np.concatenate(comm.allgather(v)) for f, v in vals.items()}}
-    if rank == 0:
-        full = {{f: slice(0, n) for f, n in SIZES3.items()}}
-        svals, sits = run(MPI.COMM_SELF, system.participants, make(), full)
-        diff = max(np.linalg.norm(gathered[f] - svals[f]) / np.linalg.norm(svals[f]) for f in svals)
-        result[name] = {{"diff": diff, "its": its, "serial_its": sits}}
+for label, spec, sizes, scales in (("3", SPEC3, SIZES3, SCALES3), ("4", SPEC4, SIZES4, SCALES4)):
+    system = random_system(spec, sizes, scales, strength=0.8, seed=43, time_varying=True)
+    own = {{f: split(n) for f, n in sizes.items()}}
+    for name, make in (("iqn", lambda: IQNILS(0.5, reuse=1)), ("aitken", lambda: Aitken(0.5, 1.5))):
+        vals, its = run(system, sizes, comm, dist_parts(system, spec, own), make(), own)
+        gathered = {{f: np.concatenate(comm.allgather(v)) for f, v in vals.items()}}
+        if rank == 0:
+            full = {{f: slice(0, n) for f, n in sizes.items()}}
+            svals, sits = run(system, sizes, MPI.COMM_SELF, system.participants(), make(), full)
+            diff = max(np.linalg.norm(gathered[f] - svals[f]) / np.linalg.norm(svals[f])
+                       for f in svals)
+            result[label + "-" + name] = {{"diff": diff, "its": its, "serial_its": sits}}
 if rank == 0:
     print("RESULT " + json.dumps(result))
 '''
@@ -477,12 +513,13 @@ def test_mpi_two_ranks_matches_serial(tmp_path):
     script.write_text(MPI_SCRIPT.format(repo=str(REPO), tests=str(REPO / "tests")))
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
     proc = subprocess.run(["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", "2",
-                           "/usr/bin/python3", str(script)],
+                           sys.executable, str(script)],
                           capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert line, proc.stdout + proc.stderr
     res = json.loads(line[0][len("RESULT "):])
+    assert len(res) == 4
     for name, r in res.items():
         assert r["its"] == r["serial_its"], (name, r)
         # same algorithm, only the summation order of the reductions differs:
