@@ -1,6 +1,7 @@
 """Serial (Gauss–Seidel) and parallel (Jacobi) implicit coupling schemes."""
 from __future__ import annotations
 
+import copy as _copy
 import logging
 import math
 import time as _time
@@ -177,7 +178,7 @@ class CouplingScheme:
         self._values = {f: np.array(v, dtype=np.float64) for f, v in initial.items()}
         self.layout = FieldLayout(coupled, {f: self._values[f].shape for f in coupled})
 
-        self.convergence = (convergence or Convergence()).bind(
+        self.convergence = _copy.copy(convergence or Convergence()).bind(
             coupled, known=list(self.writer_of) + read_only)
         self.acceleration = acceleration if acceleration is not None else ConstantRelaxation(1.0)
         self.acceleration.bind(self.layout, self.reducer, self.convergence)
