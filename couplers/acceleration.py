@@ -397,7 +397,7 @@ class IQNILS(BaseQNAcceleration):
 # ------------------------------------------------------------------ factory
 _KEYS = {"type", "omega", "max_omega", "reuse", "max_columns", "filter",
          "filter_threshold", "scaling"}
-_ALLOWED = {
+ALLOWED_KEYS = {
     "constant": {"type", "omega"},
     "aitken": {"type", "omega", "max_omega", "scaling"},
     "iqn-ils": {"type", "omega", "reuse", "max_columns", "filter", "filter_threshold",
@@ -418,10 +418,10 @@ def make_acceleration(cfg: dict) -> Acceleration:
     if unknown:
         raise ValueError(f"unknown acceleration key(s) {unknown}; allowed: {sorted(_KEYS)}")
     kind = str(cfg.get("type", "")).lower()
-    if kind not in _ALLOWED:
-        raise ValueError(f"acceleration type must be one of {sorted(_ALLOWED)}, "
+    if kind not in ALLOWED_KEYS:
+        raise ValueError(f"acceleration type must be one of {sorted(ALLOWED_KEYS)}, "
                          f"not {cfg.get('type')!r}")
-    bad = sorted(set(cfg) - _ALLOWED[kind])
+    bad = sorted(set(cfg) - ALLOWED_KEYS[kind])
     if bad:
         raise ValueError(f"key(s) {bad} do not apply to acceleration type {kind!r}")
     if kind == "constant":

@@ -1,0 +1,312 @@
+"""One coupled step, solved monolithically or partitioned, from the same blocks.
+
+Every subsolver ``i`` provides (``subsolvers/base.py``) its matrix ``A_i``,
+its input blocks ``B_ik``, its output maps ``z = O_ij x_i + o_ij`` and its
+right-hand side ``b_i(t)``. A :class:`Link` joins one output to one input
+through an exact 0/1 :class:`~partitioned.interface.Transfer` ``T``. Then
+
+* the **monolithic** system has diagonal blocks ``A_i`` and off-diagonal
+  blocks ``B_ik T O_kj`` with right-hand side ``b_i - B_ik T o_kj``;
+* the **partitioned** coupler iterates ``x_i = A_i^{-1}(b_i - B_ik y_k)``
+  with ``y_k = T (O x + o)`` of the sender.
+
+A converged partitioned step is therefore the monolithic solution of the
+very same discrete system. The absorption valve (0D) is treated identically:
+an active-set choice (open: ``Q = beta (p_mean - p_th)``, closed: ``Q = 0``)
+in the monolithic solve, a participant ``Q = max(beta (p_mean - p_th), 0)``
+in the coupling iteration.
+"""
+from __future__ import annotations
+
+import time as _time
+from dataclasses import dataclass
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from partitioned import compat
+from partitioned.interface import Transfer
+from subsolvers.linear_solver import DirectSolver
+
+SIGMA_NAMES = ("sigma_ventricles", "sigma_cranial", "sigma_brain_stem", "sigma_spinal",
+               "sigma_truncation")
+
+#: (field, sender, sender's output, receiver, receiver's input, interface
+#: facets on the sender's mesh, on the receiver's mesh; None = every node)
+LINKS = (
+    ("porous_pressure", "poroelastic", "porous_pressure", "fluid", "porous_pressure", SIGMA_NAMES, SIGMA_NAMES),
+    ("porous_velocity", "poroelastic", "porous_velocity", "fluid", "porous_velocity", SIGMA_NAMES, SIGMA_NAMES),
+    ("fluid_velocity", "fluid", "fluid_velocity", "poroelastic", "fluid_velocity", SIGMA_NAMES, SIGMA_NAMES),
+    ("dura_velocity", "dura", "dura_velocity", "fluid", "dura_velocity", None, ("dura",)),
+    ("dura_reaction", "fluid", "dura_reaction", "dura", "fluid_reaction", ("dura",), None),
+)
+#: field kinds, for the absolute convergence floors of the config
+FIELD_KIND = {"porous_pressure": "pressure", "porous_velocity": "velocity",
+              "fluid_velocity": "velocity", "dura_velocity": "velocity",
+              "dura_reaction": "force", "absorption_pressure": "pressure",
+              "absorption_rate": "flow_rate"}
+
+
+@dataclass
+class Link:
+    field: str
+    sender: str
+    output: str
+    receiver: str
+    input: str
+    transfer: Transfer
+
+
+@dataclass
+class MonolithicStep:
+    iterations: int
+
+
+class AbsorptionValve:
+    """The one-way absorption valve Q = max(beta (p_mean - p_th), 0) [m^3/s].
+
+    ``p_mean`` is the fluid's ``absorption_pressure`` output and ``threshold``
+    the valve's opening pressure on the same (deviation) scale [Pa];
+    ``beta`` [m^3/(s Pa)] the absorption coefficient.
+    """
+
+    def __init__(self, beta: float, threshold: float):
+        self.beta = beta
+        self.threshold = threshold
+        self.open = False
+
+    def rate(self, p_mean: float) -> float:
+        return max(self.beta * (p_mean - self.threshold), 0.0)
+
+
+class CoupledProblem:
+    """The subsolvers of a scene and the links between them."""
+
+    def __init__(self, subsolvers: dict, valve: AbsorptionValve | None = None):
+        self.subsolvers = dict(subsolvers)
+        self.valve = valve
+        self.links = []
+        for field, snd, out, rcv, inp, f_snd, f_rcv in LINKS:
+            if snd in self.subsolvers and rcv in self.subsolvers:
+                s, r = self.subsolvers[snd], self.subsolvers[rcv]
+                o, i = s.outputs[out], r.inputs[inp]
+                T = Transfer(o.space, s.submesh.facet_tags, f_snd,
+                             i.space, r.submesh.facet_tags, f_rcv, what=field)
+                self.links.append(Link(field, snd, out, rcv, inp, T))
+
+    @property
+    def comm(self):
+        return next(iter(self.subsolvers.values())).W.mesh.comm
+
+    def advance(self):
+        for s in self.subsolvers.values():
+            s.advance()
+        if self.valve is not None:
+            self.valve.open = self.valve.rate(self._absorption_pressure()) > 0
+
+    def quantities(self, t: float) -> dict:
+        """Every subsolver's quantities of interest, as ``subsolver.name``."""
+        q = {}
+        for name, sub in self.subsolvers.items():
+            q.update({f"{name}.{k}": v for k, v in sub.quantities().items()})
+        if self.valve is not None:
+            q["valve.absorption_rate_ml_per_s"] = 1e6 * self.valve.rate(self._absorption_pressure())
+        return q
+
+    def _absorption_pressure(self) -> float:
+        return float(self.subsolvers["fluid"].output_values()["absorption_pressure"])
+
+
+# ------------------------------------------------------------- monolithic
+class MonolithicSolver:
+    """The global block system of a step from the subsolvers' own blocks,
+    factorised once per dt (and once more for the other valve state)."""
+
+    def __init__(self, problem: CoupledProblem, petsc_options: dict | None = None):
+        self.problem = problem
+        self.names = list(problem.subsolvers)
+        self.petsc_options = petsc_options or {}
+        subs = problem.subsolvers
+        blocks = {(i, i): subs[i].A for i in self.names}
+        for link in problem.links:
+            B = subs[link.receiver].inputs[link.input].B
+            O = subs[link.sender].outputs[link.output].O
+            C = B.matMult(link.transfer.M).matMult(O)
+            key = (link.receiver, link.sender)
+            blocks[key] = blocks[key] + C if key in blocks else C
+        self._blocks = blocks
+        self._solvers = {}  # valve state -> DirectSolver
+        self.time_factorize = 0.0
+        sizes = [subs[n].A.getLocalSize()[0] for n in self.names]
+        self._offsets = np.concatenate([[0], np.cumsum(sizes)])
+
+    def _operator(self, valve_open: bool):
+        subs = self.problem.subsolvers
+        rows = []
+        for i in self.names:
+            row = []
+            for j in self.names:
+                M = self._blocks.get((i, j))
+                if i == j == "fluid" and valve_open:
+                    M = M + self._valve_block()
+                row.append(M)
+            rows.append(row)
+        nest = PETSc.Mat().createNest(rows, comm=self.problem.comm)
+        A = nest.convert("aij")
+        nest.destroy()
+        return A
+
+    def _valve_block(self):
+        """beta * (column B_Q) (row O_p): the open valve's rank-one coupling."""
+        f = self.problem.subsolvers["fluid"]
+        col = f.inputs["absorption_rate"].B
+        row = f.outputs["absorption_pressure"].O
+        beta = self.problem.valve.beta
+        comm = self.problem.comm
+        r0, r1 = col.getOwnershipRange()
+        ci = np.flatnonzero(col.getArray(readonly=True)) + r0
+        cv = col.getArray(readonly=True)[ci - r0]
+        ri = np.flatnonzero(row.getArray(readonly=True)) + row.getOwnershipRange()[0]
+        rv = row.getArray(readonly=True)[ri - row.getOwnershipRange()[0]]
+        ri_all = np.concatenate(comm.allgather(ri)).astype(PETSc.IntType)
+        rv_all = np.concatenate(comm.allgather(rv))
+        n = col.getLocalSize()
+        M = PETSc.Mat().createAIJ(((n, None), (n, None)), nnz=(len(ri_all), len(ri_all)), comm=comm)
+        for i, v in zip(ci, cv):
+            M.setValues([i], ri_all, beta * v * rv_all)
+        M.assemble()
+        return M
+
+    def _solver(self, valve_open: bool):
+        if valve_open not in self._solvers:
+            t0 = _time.perf_counter()
+            A = self._operator(valve_open)
+            self._solvers[valve_open] = DirectSolver(A, "monolithic", self.petsc_options)
+            self.time_factorize += _time.perf_counter() - t0
+        return self._solvers[valve_open]
+
+    def _rhs(self, t: float, valve_open: bool):
+        subs = self.problem.subsolvers
+        parts = {n: subs[n].rhs(t).copy() for n in self.names}
+        for link in self.problem.links:
+            off = subs[link.sender].outputs[link.output].offset
+            if off is None:
+                continue
+            B = subs[link.receiver].inputs[link.input].B
+            y = link.transfer.apply(off())
+            By = B.createVecLeft()
+            B.mult(y, By)
+            parts[link.receiver].axpy(-1.0, By)
+        if valve_open:
+            f = subs["fluid"]
+            o = f.outputs["absorption_pressure"]
+            shift = (float(o.offset()) if o.offset else 0.0) - self.problem.valve.threshold
+            parts["fluid"].axpy(-self.problem.valve.beta * shift, f.inputs["absorption_rate"].B)
+        b = self._solver(valve_open).A.createVecLeft()
+        for k, n in enumerate(self.names):
+            b.array[self._offsets[k]:self._offsets[k + 1]] = parts[n].array_r
+            parts[n].destroy()
+        return b
+
+    def step(self, step: int, t: float) -> "MonolithicStep":
+        """Solve the step at time t; leaves each subsolver's solution set.
+        ``iterations`` counts the valve's active-set passes (1 without valve)."""
+        valve = self.problem.valve
+        state = valve.open if valve is not None else False
+        for attempt in range(3):
+            solver = self._solver(state)
+            b = self._rhs(t, state)
+            x = b.duplicate()
+            solver.solve(b, x)
+            self._scatter(x)
+            if valve is None:
+                return MonolithicStep(1)
+            rate = valve.beta * (self.problem._absorption_pressure() - valve.threshold)
+            if (rate > 0) == state or rate == 0:
+                valve.open = state
+                return MonolithicStep(attempt + 1)
+            state = not state
+        raise RuntimeError(f"absorption valve active set did not settle at t = {t} s")
+
+    def _scatter(self, x):
+        for k, n in enumerate(self.names):
+            sol = self.problem.subsolvers[n].solution
+            compat.petsc_vec(sol).array[:] = x.array_r[self._offsets[k]:self._offsets[k + 1]]
+            sol.x.scatter_forward()
+
+
+# ------------------------------------------------------------ partitioned
+class PartitionedSolver:
+    """The subsolvers as coupling participants of a Dirichlet-Neumann scheme."""
+
+    def __init__(self, problem: CoupledProblem, scheme_factory):
+        self.problem = problem
+        self.time = 0.0
+        subs = problem.subsolvers
+        participants = []
+        from couplers import Participant
+        for name, sub in subs.items():
+            reads = [l for l in problem.links if l.receiver == name]
+            writes = [l for l in problem.links if l.sender == name]
+            read_fields = [l.field for l in reads]
+            write_fields = [l.field for l in writes]
+            if problem.valve is not None and name == "fluid":
+                read_fields.append("absorption_rate")
+                write_fields.append("absorption_pressure")
+            participants.append(Participant(name, read_fields, write_fields,
+                                            self._solve_function(name, reads, writes)))
+        if problem.valve is not None:
+            participants.append(Participant("absorption_valve", ["absorption_pressure"],
+                                            ["absorption_rate"], self._valve_solve))
+        self.participants = participants
+        self.scheme = scheme_factory(participants, self.initial_values())
+
+    def _root(self):
+        return self.problem.comm.rank == 0
+
+    def _zero_field(self, field):
+        if field in ("absorption_rate", "absorption_pressure"):
+            return np.zeros(1 if self._root() else 0)
+        link = next(l for l in self.problem.links if l.field == field)
+        return np.zeros(len(link.transfer.rows))
+
+    def initial_values(self) -> dict:
+        """Zero deviations: the seed's rest state."""
+        fields = [l.field for l in self.problem.links]
+        if self.problem.valve is not None:
+            fields += ["absorption_rate", "absorption_pressure"]
+        return {f: self._zero_field(f) for f in fields}
+
+    def _solve_function(self, name, reads, writes):
+        sub = self.problem.subsolvers[name]
+        comm = self.problem.comm
+
+        def solve(data):
+            inputs = {}
+            for link in reads:
+                y = sub.inputs[link.input].B.createVecRight()
+                y.array[link.transfer.rows] = data[link.field]
+                inputs[link.input] = y
+            if "absorption_rate" in data:
+                inputs["absorption_rate"] = comm.bcast(
+                    float(data["absorption_rate"][0]) if self._root() else None, root=0)
+            outputs = sub.solve(self.time, inputs)
+            result = {}
+            for link in writes:
+                z = link.transfer.apply(outputs[link.output])
+                result[link.field] = z.array_r[link.transfer.rows].copy()
+            if "absorption_pressure" in sub.outputs and self.problem.valve is not None:
+                p = float(outputs["absorption_pressure"])
+                result["absorption_pressure"] = np.array([p] if self._root() else [])
+            return result
+        return solve
+
+    def _valve_solve(self, data):
+        p = data["absorption_pressure"]
+        rate = [self.problem.valve.rate(float(p[0]))] if self._root() else []
+        return {"absorption_rate": np.array(rate)}
+
+    def step(self, step: int, t: float):
+        self.time = t
+        return self.scheme.advance(step, t)

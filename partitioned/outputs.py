@@ -1,0 +1,129 @@
+"""Run outputs, written as the run goes so that an interrupted or failed run
+keeps every completed step: quantities of interest (CSV, one row per step,
+flushed), fields (VTK, P2 kept exactly — XDMF would silently drop P2 edge
+values), and at the end (or on failure) PNG figures and a short summary."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+
+class QuantityRecorder:
+    """``quantities.csv``: time, step, coupling iterations and every subsolver's
+    quantities of interest, one flushed row per step (rank 0 writes)."""
+
+    def __init__(self, outdir: Path, comm=MPI.COMM_WORLD, append: bool = False):
+        self.path = Path(outdir) / "quantities.csv"
+        self.comm = comm
+        self._writer = None
+        self._file = None
+        self._columns = None
+        self._append = append and self.path.exists()
+
+    def record(self, row: dict):
+        if self.comm.rank != 0:
+            return
+        if self._writer is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._columns = list(row)
+            self._file = open(self.path, "a" if self._append else "w", newline="")
+            self._writer = csv.DictWriter(self._file, fieldnames=self._columns, extrasaction="ignore")
+            if not self._append:
+                self._writer.writeheader()
+        self._writer.writerow(row)
+        self._file.flush()
+
+    def close(self):
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+            self._writer = None
+
+
+def read_quantities(path: Path) -> dict[str, np.ndarray]:
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return {}
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+
+
+class FieldWriter:
+    """VTK output of each subsolver's fields every ``interval`` steps."""
+
+    def __init__(self, outdir: Path, subsolvers: dict, interval: int):
+        self.interval = interval
+        self.files = {}
+        if interval <= 0:
+            return
+        import dolfinx.io
+        for name, sub in subsolvers.items():
+            path = Path(outdir) / "fields" / f"{name}.pvd"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.files[name] = (dolfinx.io.VTKFile(sub.W.mesh.comm, str(path), "w"), sub)
+
+    def write(self, step: int, t: float):
+        if self.interval <= 0 or step % self.interval:
+            return
+        for f, sub in self.files.values():
+            for func in sub.fields():
+                f.write_function(func, t)
+
+    def close(self):
+        for f, _ in self.files.values():
+            f.close()
+
+
+def plot_quantities(csv_path: Path, png_path: Path, title: str = ""):
+    """One panel per group of quantities against time (rank 0 only)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    q = read_quantities(csv_path)
+    if not q or len(q["time"]) < 2:
+        return None
+    groups = {}
+    for k in q:
+        if k in ("time", "step"):
+            continue
+        groups.setdefault(k.split(".")[0], []).append(k)
+    n = len(groups)
+    fig, axes = plt.subplots(n, 1, figsize=(8, 2.3 * n), sharex=True, squeeze=False)
+    for ax, (g, keys) in zip(axes[:, 0], groups.items()):
+        for k in keys[:8]:
+            ax.plot(q["time"], q[k], label=k.split(".", 1)[-1])
+        ax.set_ylabel(g)
+        ax.legend(fontsize=7, loc="best")
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("time [s]")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)
+    return png_path
+
+
+def write_summary(outdir: Path, info: dict):
+    """``summary.md`` (for people) and ``summary.json`` (for scripts)."""
+    outdir = Path(outdir)
+    (outdir / "summary.json").write_text(json.dumps(info, indent=2, default=float))
+    lines = [f"# {info.get('scene', 'run')}", ""]
+    for k, v in info.items():
+        if isinstance(v, dict):
+            lines.append(f"* **{k}**:")
+            lines += [f"  * {kk}: {_fmt(vv)}" for kk, vv in v.items()]
+        else:
+            lines.append(f"* **{k}**: {_fmt(v)}")
+    (outdir / "summary.md").write_text("\n".join(lines) + "\n")
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v:.6g}"
+    return str(v)
