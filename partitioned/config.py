@@ -359,12 +359,11 @@ def _resolve_physics(cfg):
                                   f"site outside the spinal SAS (0 .. {length} m below the foramen magnum)")
     enclosed = (phys["fluid"] and not phys["poroelastic"]
                 and cfg["geometry"]["options"].get("ends", "closed") != "open")
-    if enclosed and gen in ("cns", "spinal_canal") and phys["dura"] \
-            and cfg["solver"]["kind"] == "partitioned":
+    if enclosed and gen in ("cns", "spinal_canal") and phys["dura"]:
         raise ConfigError("rigid tissue in a closed geometry with a Dirichlet-Neumann dura coupling: "
-                          "the fluid subproblem is fully enclosed by velocity data (incompressibility "
-                          "dilemma) and cannot be solved alone; use geometry.options.ends = 'open' "
-                          "or solver.kind = 'monolithic'")
+                          "the fluid block is fully enclosed by velocity data (incompressibility "
+                          "dilemma), so neither the fluid subsolver nor the monolithic system built "
+                          "from its blocks is solvable; use geometry.options.ends = 'open'")
     if enclosed and not phys["dura"] and gen in ("cns", "spinal_canal"):
         raise ConfigError("the CSF is enclosed by rigid walls everywhere (physics.poroelastic = false, "
                           "physics.dura = false, closed ends): its pressure is undetermined")

@@ -1,0 +1,60 @@
+"""Scene -> mesh -> submeshes -> subsolvers -> coupled problem.
+
+The only place that knows which subsolver takes which part of the parent
+mesh and which switches of the scene become which subsolver terms.
+"""
+from __future__ import annotations
+
+import math
+
+from partitioned import tags as T
+from partitioned.coupled import AbsorptionValve, CoupledProblem, SIGMA_NAMES
+
+
+def build_mesh_of(cfg):
+    from partitioned.geometry import build_mesh
+    geo = cfg["geometry"]
+    return build_mesh(geo["generator"], geo["mode"], geo["dimensions"], geo["refinement"],
+                      geo["mesh_size"], geo["options"])
+
+
+def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
+    from partitioned.geometry import extract_dura, extract_submesh
+    bundle = bundle if bundle is not None else build_mesh_of(cfg)
+    phys = cfg["physics"]
+    params = cfg["parameters"]
+    dt = cfg["time"]["dt"]
+    mode = cfg["geometry"]["mode"]
+    petsc = cfg["solver"]["petsc_options"]
+    subs = {}
+    if phys["fluid"]:
+        from subsolvers.fluid import FluidSolver
+        sub = extract_submesh(bundle, ["fluid"])
+        subs["fluid"] = FluidSolver(sub, mode, params, dt, terms={
+            "trabecular_resistance": phys["trabecular_resistance"],
+            "injection": phys["injection"],
+            "absorption": phys["absorption_valve"],
+            "sigma": phys["poroelastic"],   # rigid tissue: Sigma is a no-slip wall
+            "dura": phys["dura"],           # rigid dura: Gamma^d is a no-slip wall
+        }, petsc_options=petsc)
+    if phys["poroelastic"]:
+        from subsolvers.poroelastic import PoroelasticSolver
+        sub = extract_submesh(bundle, ["porous"])
+        present = set(int(v) for v in bundle.facet_tags.values)
+        clamped = [n for n in ("cord_cranial_end", "porous_outer") if T.FACET[n] in present]
+        terms = {"blood_inflow": phys["blood_inflow"], "winkler_supports": phys["winkler_supports"],
+                 "clamped": clamped}
+        if not phys["fluid"]:  # tissue only: CSF at rest pressure on Sigma
+            terms["drained"] = [n for n in SIGMA_NAMES if T.FACET[n] in present]
+        subs["poroelastic"] = PoroelasticSolver(sub, mode, params, dt, terms=terms,
+                                                petsc_options=petsc)
+    if phys["dura"]:
+        from subsolvers.dura import DuraSolver
+        subs["dura"] = DuraSolver(extract_dura(bundle), mode, params, dt, petsc_options=petsc)
+    valve = None
+    if phys["absorption_valve"]:
+        threshold = params["absorption_threshold"]
+        # deviation scale of the fluid; nan: measured by the time loop
+        valve = AbsorptionValve(params["absorption_coefficient"],
+                                math.inf if math.isnan(threshold) else threshold - params["rest_pressure"])
+    return CoupledProblem(subs, valve)
