@@ -9,6 +9,7 @@ import math
 
 from partitioned import tags as T
 from partitioned.coupled import AbsorptionValve, CoupledProblem, SIGMA_NAMES
+from subsolvers.base import tag_present
 
 
 def build_mesh_of(cfg):
@@ -40,12 +41,12 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
     if phys["poroelastic"]:
         from subsolvers.poroelastic import PoroelasticSolver
         sub = extract_submesh(bundle, ["porous"])
-        present = set(int(v) for v in bundle.facet_tags.values)
-        clamped = [n for n in ("cord_cranial_end", "porous_outer") if T.FACET[n] in present]
+        present = {n for n in T.FACET if tag_present(bundle.facet_tags, T.FACET[n])}
+        clamped = [n for n in ("cord_cranial_end", "porous_outer") if n in present]
         terms = {"blood_inflow": phys["blood_inflow"], "winkler_supports": phys["winkler_supports"],
                  "clamped": clamped}
         if not phys["fluid"]:  # tissue only: CSF at rest pressure on Sigma
-            terms["drained"] = [n for n in SIGMA_NAMES if T.FACET[n] in present]
+            terms["drained"] = [n for n in SIGMA_NAMES if n in present]
         subs["poroelastic"] = PoroelasticSolver(sub, mode, params, dt, terms=terms,
                                                 petsc_options=petsc)
     if phys["dura"]:

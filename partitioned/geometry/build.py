@@ -42,10 +42,19 @@ def default_cache_dir() -> str:
     return os.path.join(os.path.expanduser("~"), ".cache", "partitioned", "meshes")
 
 
+def _code_version() -> str:
+    """GENERATOR_VERSION plus a hash of the generating source code."""
+    h = hashlib.sha256(G.GENERATOR_VERSION.encode())
+    for mod in (G.__file__, __file__):
+        with open(mod, "rb") as f:
+            h.update(f.read())
+    return h.hexdigest()[:16]
+
+
 def cache_key(generator, mode, dims, refinement, mesh_size, opts) -> str:
     import gmsh
     payload = json.dumps({"g": generator, "m": mode, "d": dims, "r": int(refinement),
-                          "s": float(mesh_size), "o": opts, "v": G.GENERATOR_VERSION,
+                          "s": float(mesh_size), "o": opts, "v": _code_version(),
                           "gmsh": gmsh.__version__}, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:20]
 
@@ -85,6 +94,11 @@ def build_mesh(generator, mode, dimensions=None, refinement=0, mesh_size=1.0,
                 gmsh.option.setNumber("Mesh.MshFileVersion", 4.1)
                 gmsh.write(tmp)
                 os.replace(tmp, path)
+                # read back, so a fresh mesh and a cached one are identical
+                # (the .msh text is not bit-exact for every coordinate)
+                gmsh.model.remove()
+                gmsh.model.add(f"partitioned-{generator}")
+                gmsh.merge(path)
         except Exception as e:  # report on all ranks instead of hanging
             import traceback
             traceback.print_exc()
@@ -118,17 +132,35 @@ def _gmsh_cleanup(own):
 
 # --------------------------------------------------------------- generation
 def _generate(generator, mode, dims, opts, refinement, mesh_size):
+    """Build and mesh.  In 3D the profile is revolved once by 2*pi; a profile
+    off the axis (annular channel) is revolved as two glued half turns
+    instead, since the seam face of a full turn makes the 3D mesher fail
+    (PLC error).  (Half turns in turn fail for the coarse 3D cns.)"""
+    strategy = None
+    if mode == "3d" and generator != "box":
+        strategy = "halves" if generator == "channel" and dims["r_inner"] > 0 else "full"
+    _generate_once(generator, mode, dims, opts, refinement, mesh_size, strategy)
+
+
+def _generate_once(generator, mode, dims, opts, refinement, mesh_size, strategy):
     import gmsh
     occ = gmsh.model.occ
     prof = G.make_profile(generator, mode, dims, opts)
     prof.build(occ)
     tdim = 3 if mode == "3d" else 2
-    revolved = mode == "3d" and generator != "box"
-    if revolved:
+    if strategy is not None:
         surfs = gmsh.model.getEntities(2)
-        out = occ.revolve(surfs, 0, 0, 0, 0, 1, 0, 2 * math.pi)
-        vols = [e for e in out if e[0] == 3]
-        occ.remove(surfs, recursive=False)
+        vols = []
+        if strategy == "full":
+            out = occ.revolve(surfs, 0, 0, 0, 0, 1, 0, 2 * math.pi)
+            vols = [e for e in out if e[0] == 3]
+            occ.remove(surfs, recursive=False)
+        else:
+            copy = occ.copy(surfs)
+            occ.rotate(copy, 0, 0, 0, 0, 1, 0, math.pi)
+            for ss in (surfs, copy):
+                out = occ.revolve(ss, 0, 0, 0, 0, 1, 0, math.pi)
+                vols += [e for e in out if e[0] == 3]
         occ.synchronize()
         if len(vols) > 1:
             occ.fragment(vols[:1], vols[1:])
@@ -156,6 +188,8 @@ def _generate(generator, mode, dims, opts, refinement, mesh_size):
     gmsh.model.mesh.setSizeCallback(size_cb)
     gmsh.model.mesh.generate(tdim)
     _classify(prof, mode, generator, tdim)
+    gmsh.model.mesh.renumberNodes()
+    gmsh.model.mesh.renumberElements()
 
 
 def _classify(prof, mode, generator, tdim):

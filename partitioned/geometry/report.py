@@ -133,7 +133,7 @@ def mesh_report(bundle) -> dict:
         / max(mesh.topology.index_map(tdim).size_global, 1),
         "cells": cells, "regions": regions, "facets": facets,
     }
-    if bundle.generator == "cns":
+    if bundle.generator == "cns" and all(k in regions for k in ("parenchyma", "ventricles", "spinal_sas", "cranial_sas")):
         rep["derived"] = _cns_derived(rep, extents, bundle.mode)
     return rep
 
