@@ -54,8 +54,9 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
         subs["dura"] = DuraSolver(extract_dura(bundle), mode, params, dt, petsc_options=petsc)
     valve = None
     if phys["absorption_valve"]:
-        threshold = params["absorption_threshold"]
-        # deviation scale of the fluid; nan: measured by the time loop
+        threshold = params["absorption_threshold"]  # absolute [Pa]; nan: measured
         valve = AbsorptionValve(params["absorption_coefficient"],
-                                math.inf if math.isnan(threshold) else threshold - params["rest_pressure"])
+                                None if math.isnan(threshold) else threshold - params["rest_pressure"],
+                                measure_until=params["injection_start"],
+                                period=cfg["time"]["cycle_period"])
     return CoupledProblem(subs, valve)

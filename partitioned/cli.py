@@ -57,6 +57,13 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_verify(args) -> int:
+    from partitioned import verify
+    verify.run(Path(args.output), args.levels, args.physics or verify.PHYSICS, args.modes or verify.MODES)
+    print(f"tables and plots in {args.output}/")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="partitioned", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -70,6 +77,12 @@ def main(argv=None) -> int:
     p = sub.add_parser("run", help="run a scene end to end")
     _config_args(p)
     p.set_defaults(func=cmd_run)
+    p = sub.add_parser("verify", help="convergence studies of every subsolver: tables and plots")
+    p.add_argument("--output", default="results/verify")
+    p.add_argument("--levels", type=int, default=4)
+    p.add_argument("--physics", nargs="*", choices=("fluid", "poroelastic", "dura"))
+    p.add_argument("--modes", nargs="*", choices=("axisymmetric", "cartesian"))
+    p.set_defaults(func=cmd_verify)
     args = parser.parse_args(argv)
     try:
         return args.func(args)

@@ -367,6 +367,14 @@ def _resolve_physics(cfg):
     if enclosed and not phys["dura"] and gen in ("cns", "spinal_canal"):
         raise ConfigError("the CSF is enclosed by rigid walls everywhere (physics.poroelastic = false, "
                           "physics.dura = false, closed ends): its pressure is undetermined")
+    par, t = cfg["parameters"], cfg["time"]
+    if phys["absorption_valve"] and math.isnan(par["absorption_threshold"]) \
+            and par["injection_start"] < t["start_time"] + t["cycle_period"]:
+        raise ConfigError("parameters.absorption_threshold = nan is measured as the maximum CSF "
+                          "pressure over the last physiological cycle before the injection, so "
+                          f"parameters.injection_start ({par['injection_start']} s) must be at least "
+                          f"one cycle ({t['cycle_period']} s) after time.start_time; or give the "
+                          "threshold in Pa")
     subs = [s for s in ("fluid", "poroelastic", "dura") if phys[s]]
     if cfg["solver"]["kind"] == "partitioned" and len(subs) < 2:
         raise ConfigError(f"solver.kind = 'partitioned' needs at least two subsolvers, this scene "

@@ -18,6 +18,7 @@ in the coupling iteration.
 """
 from __future__ import annotations
 
+import math
 import time as _time
 from dataclasses import dataclass
 
@@ -66,18 +67,36 @@ class MonolithicStep:
 class AbsorptionValve:
     """The one-way absorption valve Q = max(beta (p_mean - p_th), 0) [m^3/s].
 
-    ``p_mean`` is the fluid's ``absorption_pressure`` output and ``threshold``
-    the valve's opening pressure on the same (deviation) scale [Pa];
-    ``beta`` [m^3/(s Pa)] the absorption coefficient.
+    ``p_mean`` is the fluid's ``absorption_pressure`` output and the
+    threshold ``p_th`` the opening pressure on the same (deviation) scale
+    [Pa]; ``beta`` [m^3/(s Pa)] the absorption coefficient. With
+    ``threshold=None`` the seed's rule applies: p_th is the maximum of
+    p_mean over the last physiological cycle, ``[measure_until - period,
+    measure_until]`` [s]; the valve stays shut until then.
     """
 
-    def __init__(self, beta: float, threshold: float):
+    def __init__(self, beta: float, threshold: float | None, measure_until: float = 0.0,
+                 period: float = 1.0):
         self.beta = beta
-        self.threshold = threshold
+        self.threshold = math.inf if threshold is None else threshold
+        self.measuring = threshold is None
+        self.measure_until = measure_until
+        self.period = period
+        self._max = -math.inf
         self.open = False
 
     def rate(self, p_mean: float) -> float:
         return max(self.beta * (p_mean - self.threshold), 0.0)
+
+    def observe(self, t: float, p_mean: float):
+        """Record an accepted step's mean pressure (for the measured threshold)."""
+        if not self.measuring:
+            return
+        eps = 1e-9 * max(self.period, 1.0)
+        if t > self.measure_until - self.period - eps:
+            self._max = max(self._max, p_mean)
+        if t >= self.measure_until - eps:
+            self.threshold, self.measuring = self._max, False
 
 
 class CoupledProblem:
@@ -99,11 +118,15 @@ class CoupledProblem:
     def comm(self):
         return next(iter(self.subsolvers.values())).W.mesh.comm
 
-    def advance(self):
+    def advance(self, t: float):
+        """Accept the step that ended at time t [s]."""
+        self.time = t
         for s in self.subsolvers.values():
             s.advance()
         if self.valve is not None:
-            self.valve.open = self.valve.rate(self._absorption_pressure()) > 0
+            p = self._absorption_pressure()
+            self.valve.observe(self.time, p)
+            self.valve.open = self.valve.rate(p) > 0
 
     def quantities(self, t: float) -> dict:
         """Every subsolver's quantities of interest, as ``subsolver.name``."""

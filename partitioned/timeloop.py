@@ -78,7 +78,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
         for k, t in enumerate(times):
             its = solver.step(k, t).iterations
             iterations.append(its)
-            problem.advance()
+            problem.advance(t)
             recorder.record({"time": t, "step": k, "iterations": its, **problem.quantities(t)})
             fields.write(k, t)
             bar.update(1)
