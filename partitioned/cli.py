@@ -57,6 +57,28 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_compare(args) -> int:
+    from mpi4py import MPI
+    from partitioned import compare
+    from partitioned.build import build_problem
+    cfg, scene = _load(args)
+    outdir = Path(args.output or Path(cfg["output"]["directory"]) / "compare")
+    problem = build_problem(cfg, scene)
+    variants = compare.DEFAULT_VARIANTS
+    if args.variants:
+        variants = []
+        for v in args.variants:  # scheme/type[:omega]
+            scheme, acc = v.split("/")
+            typ, _, omega = acc.partition(":")
+            variants.append((scheme, {"type": typ, **({"omega": float(omega)} if omega else {})}))
+    _, rows = compare.compare(cfg, problem, variants, args.steps, outdir=outdir)
+    if MPI.COMM_WORLD.rank == 0:
+        compare.write_comparison(rows, outdir, cfg["scene"]["name"])
+        print((outdir / "comparison.md").read_text())
+        print(f"written: {outdir}/comparison.csv, comparison.md, comparison.png")
+    return 0
+
+
 def cmd_verify(args) -> int:
     from partitioned import verify
     verify.run(Path(args.output), args.levels, args.physics or verify.PHYSICS, args.modes or verify.MODES)
@@ -77,6 +99,13 @@ def main(argv=None) -> int:
     p = sub.add_parser("run", help="run a scene end to end")
     _config_args(p)
     p.set_defaults(func=cmd_run)
+    p = sub.add_parser("compare", help="monolithic vs partitioned variants on one scene")
+    _config_args(p)
+    p.add_argument("--steps", type=int, default=None, help="steps to run (default: the scene's)")
+    p.add_argument("--variants", nargs="*", metavar="SCHEME/TYPE[:OMEGA]",
+                   help="e.g. serial/iqn-ils parallel/constant:0.3 (default: all six)")
+    p.add_argument("--output", help="directory (default: <output.directory>/compare)")
+    p.set_defaults(func=cmd_compare)
     p = sub.add_parser("verify", help="convergence studies of every subsolver: tables and plots")
     p.add_argument("--output", default="results/verify")
     p.add_argument("--levels", type=int, default=4)
