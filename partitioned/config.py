@@ -254,24 +254,23 @@ def validate(raw: dict) -> dict:
 
 
 def _check_geometry(cfg):
+    from partitioned.geometry import default_dimensions
+    from partitioned.geometry.generators import resolve
     geo = cfg["geometry"]
-    if geo["generator"] == "cns" and geo["mode"] == "planar":
-        raise ConfigError("geometry.mode = 'planar' is not available for the cns generator "
-                          "(use 'axisymmetric' or '3d')")
     for name, value in geo["dimensions"].items():
         if isinstance(value, bool) or not isinstance(value, NUMBER):
             raise ConfigError(f"geometry.dimensions.{name} must be a number [m], got {value!r}")
         if value < 0:
             raise ConfigError(f"geometry.dimensions.{name} = {value!r} m must be >= 0")
-    try:
-        from partitioned.geometry import default_dimensions
-    except ImportError:  # geometry package not importable: checked at meshing time
-        return
     valid = default_dimensions(geo["generator"])
     for name in geo["dimensions"]:
         if name not in valid:
             raise ConfigError(f"unknown key geometry.dimensions.{name} for generator "
                               f"{geo['generator']!r}" + _nearest(name, valid))
+    try:  # the generator's own checks of mode and options, without meshing
+        resolve(geo["generator"], geo["mode"], geo["dimensions"], geo["options"])
+    except ValueError as exc:
+        raise ConfigError(f"[geometry] {exc}") from exc
 
 
 def _check_time(cfg):
@@ -309,6 +308,8 @@ def available_regions(cfg) -> set[str]:
             regions.discard("porous")
         if opts.get("fluid_region") == "cranial_sas":
             regions = (regions - {"spinal_sas"}) | {"cranial_sas", "rigid_wall"}
+        if opts.get("porous_region") == "parenchyma":
+            regions.add("parenchyma")
     return regions
 
 
@@ -348,15 +349,21 @@ def _resolve_physics(cfg):
                     "injection": "the injection site must lie in the spinal SAS"}.get(term, term)
             raise ConfigError(f"physics.{term} = true is inconsistent: {what}, but {why}")
     if phys["injection"] and gen == "cns":
-        dims = cfg["geometry"]["dimensions"]
-        depth = dims.get("injection_depth")
-        length = dims.get("spinal_length")
-        if depth is not None:
-            from partitioned.geometry import default_dimensions
-            length = length if length is not None else default_dimensions("cns").get("spinal_length")
-            if length is not None and not 0 < depth < length:
-                raise ConfigError(f"geometry.dimensions.injection_depth = {depth} m puts the injection "
-                                  f"site outside the spinal SAS (0 .. {length} m below the foramen magnum)")
+        from partitioned.geometry import default_dimensions
+        dims = {**default_dimensions("cns"), **cfg["geometry"]["dimensions"]}
+        depth, height, length = dims["injection_depth"], dims["injection_height"], dims["dura_length"]
+        if not (height / 2 < depth < length - height / 2):
+            raise ConfigError(f"geometry.dimensions.injection_depth = {depth} m puts the injection "
+                              f"site outside the spinal SAS (it must lie {height / 2:g} .. "
+                              f"{length - height / 2:g} m below the foramen magnum)")
+    par, t = cfg["parameters"], cfg["time"]
+    if phys["absorption_valve"] and math.isnan(par["absorption_threshold"]) \
+            and par["injection_start"] < t["start_time"] + t["cycle_period"]:
+        raise ConfigError("parameters.absorption_threshold = nan is measured as the maximum CSF "
+                          "pressure over the last physiological cycle before the injection, so "
+                          f"parameters.injection_start ({par['injection_start']} s) must be at least "
+                          f"one cycle ({t['cycle_period']} s) after time.start_time; or give the "
+                          "threshold in Pa")
     enclosed = (phys["fluid"] and not phys["poroelastic"]
                 and cfg["geometry"]["options"].get("ends", "closed") != "open")
     if enclosed and gen in ("cns", "spinal_canal") and phys["dura"]:
@@ -367,14 +374,6 @@ def _resolve_physics(cfg):
     if enclosed and not phys["dura"] and gen in ("cns", "spinal_canal"):
         raise ConfigError("the CSF is enclosed by rigid walls everywhere (physics.poroelastic = false, "
                           "physics.dura = false, closed ends): its pressure is undetermined")
-    par, t = cfg["parameters"], cfg["time"]
-    if phys["absorption_valve"] and math.isnan(par["absorption_threshold"]) \
-            and par["injection_start"] < t["start_time"] + t["cycle_period"]:
-        raise ConfigError("parameters.absorption_threshold = nan is measured as the maximum CSF "
-                          "pressure over the last physiological cycle before the injection, so "
-                          f"parameters.injection_start ({par['injection_start']} s) must be at least "
-                          f"one cycle ({t['cycle_period']} s) after time.start_time; or give the "
-                          "threshold in Pa")
     subs = [s for s in ("fluid", "poroelastic", "dura") if phys[s]]
     if cfg["solver"]["kind"] == "partitioned" and len(subs) < 2:
         raise ConfigError(f"solver.kind = 'partitioned' needs at least two subsolvers, this scene "

@@ -31,12 +31,12 @@ def test_defaults_are_table_1_in_si():
 
 
 def test_set_overrides_nested_values_with_toml_types():
-    cfg = load_config(raw={}, overrides=["time.dt=0.001", "solver.acceleration.type=aitken",
-                                         "physics.injection=true", "geometry.options.ends=open",
+    cfg = load_config(raw={"geometry": {"generator": "spinal_canal"}}, overrides=["time.dt=0.001", "solver.acceleration.type=aitken",
+                                         "physics.dura=false", "geometry.options.ends=open",
                                          "parameters.storage_coefficient=0"])
     assert cfg["time"]["dt"] == 0.001
     assert cfg["solver"]["acceleration"]["type"] == "aitken"
-    assert cfg["physics"]["injection"] is True
+    assert cfg["physics"]["dura"] is False
     assert cfg["geometry"]["options"]["ends"] == "open"
     assert cfg["parameters"]["storage_coefficient"] == 0.0
 
@@ -82,6 +82,13 @@ BAD = [  # (raw config, --set overrides, words the message must contain)
     ({"solver": {"absolute_tolerance": {"presure": 1.0}}}, [], "did you mean 'pressure'"),
     ({"physics": {"blood_inflow": "yes"}}, [], "must be true, false or \"auto\""),
     ({}, ["time.dt"], "expected section.key=value"),
+    ({"geometry": {"dimensions": {"dura_radus": 0.008}}}, [], "geometry.dimensions.dura_radus for generator 'cns'; did you mean 'dura_radius'"),
+    ({"geometry": {"generator": "spinal_canal", "options": {"ends": "half"}}}, [], "option 'ends' = 'half' invalid"),
+    ({"geometry": {"mode": "planar"}}, [], "generator 'cns' has no mode 'planar'"),
+    ({"physics": {"injection": True, "absorption_valve": True}}, [],
+     "absorption_threshold = nan is measured as the maximum CSF pressure over the last physiological cycle"),
+    ({"physics": {"injection": True}, "geometry": {"dimensions": {"injection_depth": 0.7}}}, [],
+     "puts the injection site outside the spinal SAS"),
 ]
 
 
