@@ -120,7 +120,8 @@ def mesh_report(bundle) -> dict:
         pts = P.reshape(-1, 3)
         lo = pts.min(axis=0) if pts.size else np.full(3, np.inf)
         hi = pts.max(axis=0) if pts.size else np.full(3, -np.inf)
-        extents[name] = (comm.allreduce(lo, op=MPI.MIN), comm.allreduce(hi, op=MPI.MAX))
+        extents[name] = (np.array([comm.allreduce(float(v), op=MPI.MIN) for v in lo]),
+                         np.array([comm.allreduce(float(v), op=MPI.MAX) for v in hi]))
 
     rep = {
         "generator": bundle.generator, "mode": bundle.mode,
