@@ -1,0 +1,519 @@
+"""Poroelastic tissue subsolver on Omega^p (brain parenchyma, brain stem, cord).
+
+The seed's three-field Biot formulation (Appendix "Weak form of the Biot
+equations"): unknowns displacement ``d`` [m] (P2 vector), pore pressure ``p``
+[Pa] (P1, deviation from the rest pressure ``p_0``) and total pressure
+``phi = alpha p - lambda div d`` [Pa] (P1), backward Euler in time,
+
+    -div sigma = f,       sigma = -phi I + 2 mu eps(d),
+    (1/lam) phi - (alpha/lam) p + div d = 0,
+    (c + alpha^2/lam) dp/dt - (alpha/lam) dphi/dt - div(K grad p) = g,
+
+with K = kappa/mu^f and g = Q_blood(t)/V^p in the parenchyma only. On Sigma
+(every ``sigma_*`` facet present; n^p = FacetNormal, n^f = -n^p) the seed's
+coupled weak form gives
+
+* normal traction ``sigma^p n^p . n = p^p`` from the transmission condition
+  ``n.sigma^f.n = -p^p``: the term ``-int w . p n^f = +int p (w . n^p)`` uses
+  the porous pressure itself, so it sits in A;
+* BJS: ``-int beta P_tau w . (u^f - (d - d_n)/dt)`` with
+  ``beta = gamma mu^f / sqrt(kappa)`` (DESIGN sec. 5), ``P_tau`` from
+  :meth:`Coordinates.tangent_projector` (no cross products, which break in the
+  meridian plane);
+* Darcy flux ``+int q (u^f - (d - d_n)/dt) . n^f`` (DESIGN sec. 5: the seed's
+  d^d there means d^p);
+* Winkler supports f^W: ``-k^c d`` on sigma_cranial, ``-k^c (n x n) d`` on
+  sigma_brain_stem, ``-k^s (n x n) d`` on sigma_spinal.
+
+Sign convention of the assembled rows (say so, because the monolithic
+assembly inherits it): the displacement row is the seed's momentum equation
+as written; the phi row and the p row are the seed's G^p rows as written
+(negative (phi, p) block) and the p row is multiplied by ``dt``. With that
+choice A is *symmetric* (indefinite): the d-phi couplings are ``-int phi
+div w`` / ``-int psi div d``, the phi-p couplings ``alpha/lam`` both ways and
+the Sigma couplings ``+int p w.n^p`` / ``+int q d.n^p``. The fluid velocity
+enters only through the input block B:
+
+    A x + B u^f = b(t) = R x_n + dt-scaled sources,
+
+    B u^f = -int beta P_tau w . u^f  +  dt int q u^f . n^f.
+
+All integrals carry the coordinate weight ``c.r`` (2*pi dropped).
+
+Inputs : ``fluid_velocity`` [m/s], aux P2 vector space on this mesh (the
+         collapsed displacement space), read on Sigma dofs.
+Outputs: ``porous_pressure`` [Pa] (deviation from p_0), aux P1 space;
+         ``porous_velocity`` = (d - d_n)/dt [m/s] on Sigma, aux P2 vector.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable, Mapping
+
+import numpy as np
+import ufl
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import dolfinx
+import dolfinx.fem
+import dolfinx.fem.petsc
+import dolfinx.mesh
+
+from partitioned import compat
+from partitioned import tags as T
+from partitioned.parameters import DEFAULTS, lame_tissue
+from subsolvers.base import (CouplingInput, CouplingOutput, MissingTagError,
+                             Subsolver, assemble_matrix, assemble_vector,
+                             require_tags, tag_present, zero_rows)
+from subsolvers.coordinates import Coordinates
+
+# Winkler support on each Sigma part: (parameter name, normal only?)
+WINKLER = {
+    "sigma_cranial": ("trabecular_stiffness", False),
+    "sigma_brain_stem": ("trabecular_stiffness", True),
+    "sigma_spinal": ("spinal_microstructure_stiffness", True),
+}
+REGION_MODULUS = {
+    "parenchyma": "parenchyma_youngs_modulus",
+    "brain_stem": "brain_stem_youngs_modulus",
+    "spinal_cord": "spinal_cord_youngs_modulus",
+}
+_AXIS_TOL = 1e-12  # [m] a mesh touching r = 0 to round-off has an axis
+
+
+def _facet_value(name):
+    return int(name) if isinstance(name, (int, np.integer)) else T.FACET[name]
+
+
+def _cell_value(name):
+    return int(name) if isinstance(name, (int, np.integer)) else T.CELL[name]
+
+
+def _extraction(Vaux, parent_map, W, dofs_blocks):
+    """0/1 Mat (rows: Vaux layout, cols: W layout) copying the W dofs of a
+    collapsed subspace onto the owned ``dofs_blocks`` of Vaux; other rows
+    stay zero. Returns (Mat, owned unrolled local dofs of Vaux)."""
+    bs = Vaux.dofmap.index_map_bs
+    imap = Vaux.dofmap.index_map
+    nloc = imap.size_local
+    blocks = np.asarray(dofs_blocks, dtype=np.int32)
+    blocks = blocks[blocks < nloc]
+    comp = np.arange(bs, dtype=np.int64)
+    rows_local = (blocks[:, None].astype(np.int64) * bs + comp).ravel()
+    gblocks = np.asarray(imap.local_to_global(blocks), dtype=np.int64)
+    rows_global = (gblocks[:, None] * bs + comp).ravel()
+    cols_local = np.asarray(parent_map, dtype=np.int32)[rows_local]
+    cols_global = np.asarray(W.dofmap.index_map.local_to_global(cols_local), dtype=np.int64)
+    nW = W.dofmap.index_map.size_local * W.dofmap.index_map_bs
+    E = PETSc.Mat().createAIJ(((nloc * bs, PETSc.DECIDE), (nW, PETSc.DECIDE)),
+                              nnz=(1, 1), comm=W.mesh.comm)
+    E.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
+    for rg, cg in zip(rows_global, cols_global):
+        E.setValue(int(rg), int(cg), 1.0)
+    E.assemble()
+    return E, rows_local.astype(np.int32)
+
+
+class PoroelasticSolver(Subsolver):
+    """Three-field Biot subsolver (see the module docstring for the forms).
+
+    Parameters
+    ----------
+    submesh : SubmeshData of Omega^p; cell tags parenchyma / brain_stem /
+        spinal_cord, facet tags sigma_*, axis_porous (axisymmetric), and any
+        facets named in ``terms``.
+    mode : ``"axisymmetric"`` or ``"cartesian"`` (2D/3D).
+    params : mapping name -> float (Table 1 names, SI), merged over
+        :data:`partitioned.parameters.DEFAULTS`.
+    dt : time step [s].
+    terms : optional switches and extra data:
+        ``winkler_supports`` (bool, default True);
+        ``blood_inflow`` (bool, default: True when parenchyma cells exist);
+        ``clamped``: facet names with d = 0;
+        ``roller``: [(facet name, component)] with d_component = 0;
+        ``drained``: facet names with p = 0 (deviation from p_0);
+        ``body_force``: [(amplitude(t), ufl vector)] [N/m^3];
+        ``traction``: [(facet name, amplitude(t), ufl vector)] [Pa], an
+        applied load added to sigma^p n^p;
+        ``fluid_source``: [(amplitude(t), ufl scalar)] [1/s], added to g;
+        ``boundary_inflow``: [(facet name, amplitude(t), ufl scalar)] [m/s],
+        prescribed inflow K grad p . n^p (added to the Sigma flux there).
+        The ufl expressions may use ``ufl.SpatialCoordinate(submesh.mesh)``;
+        each is assembled once, rhs(t) only scales it.
+    petsc_options : extra options for :class:`DirectSolver`.
+    blood_inflow : callable t -> Q_blood [m^3/s]; default
+        ``partitioned.drivers.blood_inflow`` (imported lazily).
+    """
+
+    name = "poroelastic"
+
+    def __init__(self, submesh, mode: str, params: Mapping, dt: float,
+                 terms: Mapping | None = None, petsc_options=None,
+                 blood_inflow: Callable | None = None):
+        super().__init__(petsc_options)
+        t0 = time.perf_counter()
+        self.timings = {}
+        self.submesh = submesh
+        mesh = submesh.mesh
+        self.mesh = mesh
+        self.comm = mesh.comm
+        self.c = c = Coordinates(mesh, mode)
+        self.mode = c.mode
+        self.dt = dt = float(dt)
+        self.params = prm = {**DEFAULTS, **dict(params)}
+        terms = dict(terms or {})
+        self.terms = terms
+        ct, ft = submesh.cell_tags, submesh.facet_tags
+        tdim = mesh.topology.dim
+        fdim = tdim - 1
+        gdim = mesh.geometry.dim
+        mesh.topology.create_connectivity(fdim, tdim)
+
+        # ------------------------------------------------------ regions/tags
+        self.regions = [r for r in REGION_MODULUS if tag_present(ct, T.CELL[r])]
+        if not self.regions:
+            raise MissingTagError("poroelastic: the mesh has no porous cell tag "
+                                  "(parenchyma, brain_stem or spinal_cord)")
+        ncells = mesh.topology.index_map(tdim).size_local
+        bad = np.setdiff1d(np.unique(ct.values), [T.CELL[r] for r in REGION_MODULUS])
+        if self.comm.allreduce(int(bad.size), op=MPI.MAX) > 0:
+            raise ValueError(f"poroelastic: cell tags {bad.tolist()} are not porous regions")
+        nt = self.comm.allreduce(int(np.count_nonzero(ct.indices < ncells)), op=MPI.SUM)
+        nc = self.comm.allreduce(ncells, op=MPI.SUM)
+        if nt != nc:
+            raise ValueError(f"poroelastic: {nc - nt} cells carry no region tag")
+        use_blood = terms.get("blood_inflow", "parenchyma" in self.regions)
+        if use_blood:
+            require_tags(self.name, ct, ["parenchyma"], "cell")
+        self.use_blood = bool(use_blood)
+        self._blood_inflow = blood_inflow
+        use_winkler = bool(terms.get("winkler_supports", True))
+        self.sigma = [s for s in T.SIGMA if tag_present(ft, T.FACET[s])]
+        names = list(terms.get("clamped", ())) + list(terms.get("drained", ())) \
+            + [f for f, _ in terms.get("roller", ())] \
+            + [e[0] for e in terms.get("traction", ())] \
+            + [e[0] for e in terms.get("boundary_inflow", ())]
+        for name in names:
+            if not tag_present(ft, _facet_value(name)):
+                raise MissingTagError(f"{self.name}: the mesh has no facet tag {name!r} "
+                                      f"(value {_facet_value(name)}), which this scene needs")
+        if c.axisymmetric:
+            rmin = self.comm.allreduce(float(mesh.geometry.x[:, 0].min()) if
+                                       mesh.geometry.x.shape[0] else math.inf, op=MPI.MIN)
+            self.has_axis = rmin < _AXIS_TOL
+            if self.has_axis:
+                require_tags(self.name, ft, ["axis_porous"], "facet")
+        else:
+            self.has_axis = False
+
+        # ------------------------------------------------------------ spaces
+        P2 = compat.element(mesh, "Lagrange", 2, (gdim,))
+        P1 = compat.element(mesh, "Lagrange", 1)
+        self.W = W = compat.function_space(mesh, compat.mixed_element([P2, P1, P1]))
+        self.V_d, self.map_d = W.sub(0).collapse()
+        self.V_p, self.map_p = W.sub(1).collapse()
+        self.V_phi, self.map_phi = W.sub(2).collapse()
+        self.map_d = np.asarray(self.map_d, dtype=np.int32)
+        self.map_p = np.asarray(self.map_p, dtype=np.int32)
+        self.map_phi = np.asarray(self.map_phi, dtype=np.int32)
+        self.solution = dolfinx.fem.Function(W, name="poroelastic")
+        self.previous = dolfinx.fem.Function(W, name="poroelastic_previous")
+
+        # ---------------------------------------------- region-wise material
+        DG0 = compat.function_space(mesh, ("DG", 0))
+        lam, mu = dolfinx.fem.Function(DG0), dolfinx.fem.Function(DG0)
+        nu = prm["tissue_poisson_ratio"]
+        for region, key in REGION_MODULUS.items():
+            cells = ct.indices[ct.values == T.CELL[region]]
+            l_, m_ = lame_tissue(prm[key], nu)
+            lam.x.array[cells] = l_
+            mu.x.array[cells] = m_
+        lam.x.scatter_forward()
+        mu.x.scatter_forward()
+        self.lam, self.mu = lam, mu
+        alpha = prm["biot_coefficient"]
+        storage = prm["storage_coefficient"]
+        K = prm["permeability"] / prm["fluid_viscosity"]
+        beta = prm["slip_rate_coefficient"] * prm["fluid_viscosity"] / math.sqrt(prm["permeability"])
+        self.beta = beta
+        S = storage + alpha ** 2 / lam   # (c + alpha^2/lam) [1/Pa]
+
+        # ---------------------------------------------------------- measures
+        dx = ufl.Measure("dx", domain=mesh, subdomain_data=ct)
+        ds = ufl.Measure("ds", domain=mesh, subdomain_data=ft)
+        dS = ufl.Measure("dS", domain=mesh, subdomain_data=ft)
+        self._dx, self._ds, self._dS = dx, ds, dS
+        r = c.r
+        n = ufl.FacetNormal(mesh)            # n^p, outward from the tissue
+
+        d, p, phi = ufl.TrialFunctions(W)
+        w, q, psi = ufl.TestFunctions(W)
+        eps = c.sym_grad
+        a = (2.0 * mu * ufl.inner(eps(d), eps(w)) - phi * c.div(w)) * r * dx \
+            + (-psi * c.div(d) - psi * phi / lam + alpha / lam * psi * p) * r * dx \
+            + (alpha / lam * q * phi - S * q * p
+               - dt * K * ufl.inner(ufl.grad(p), ufl.grad(q))) * r * dx
+        # previous-step operator: b = R x_n (+ sources)
+        dn, pn, phin = ufl.TrialFunctions(W)
+        Rform = (-S * q * pn + alpha / lam * q * phin) * r * dx
+        uf = ufl.TrialFunction(self.V_d)
+        Bform = None
+        for s in self.sigma:
+            dsi = ds(T.FACET[s])
+            Pt = c.tangent_projector(n)
+            a += (p * ufl.dot(w, n) + q * ufl.dot(d, n)) * r * dsi
+            a += beta / dt * ufl.inner(c.vector(w), ufl.dot(Pt, c.vector(d))) * r * dsi
+            Rform += (beta / dt * ufl.inner(c.vector(w), ufl.dot(Pt, c.vector(dn)))
+                      + q * ufl.dot(dn, n)) * r * dsi
+            term = (-beta * ufl.inner(c.vector(w), ufl.dot(Pt, c.vector(uf)))
+                    - dt * q * ufl.dot(uf, n)) * r * dsi
+            Bform = term if Bform is None else Bform + term
+            if use_winkler and s in WINKLER:
+                key, normal_only = WINKLER[s]
+                k = prm[key]
+                if normal_only:
+                    a += k * ufl.dot(w, n) * ufl.dot(d, n) * r * dsi
+                else:
+                    a += k * ufl.dot(w, d) * r * dsi
+        self.winkler = use_winkler
+
+        # ------------------------------------------------------- Dirichlet
+        bcs = []
+        self._bc_dofs = []
+        Wsub0 = W.sub(0)
+        if self.has_axis:
+            facets = ft.indices[ft.values == T.FACET["axis_porous"]]
+            bcs.append(self._zero_bc(Wsub0.sub(0), facets))
+        for name in terms.get("clamped", ()):
+            bcs.append(self._zero_bc(Wsub0, ft.indices[ft.values == _facet_value(name)]))
+        for name, comp in terms.get("roller", ()):
+            bcs.append(self._zero_bc(Wsub0.sub(int(comp)), ft.indices[ft.values == _facet_value(name)]))
+        for name in terms.get("drained", ()):
+            bcs.append(self._zero_bc(W.sub(1), ft.indices[ft.values == _facet_value(name)]))
+        self.bcs = bcs
+        nW = W.dofmap.index_map.size_local
+        bc_dofs = np.unique(np.concatenate([b[1] for b in self._bc_dofs] or
+                                           [np.zeros(0, np.int32)])).astype(np.int32)
+        self.bc_dofs = bc_dofs[bc_dofs < nW]          # owned local rows
+
+        # --------------------------------------------------------- assemble
+        self.A = assemble_matrix(a, [b[0] for b in self._bc_dofs])
+        self.R = zero_rows(assemble_matrix(Rform), self.bc_dofs)
+        self._b = self.A.createVecRight()
+        # blood inflow: g = Q(t)/V^p in the parenchyma; p row scaled by -dt
+        self.parenchyma_volume = None
+        self.g_shape = None
+        if self.use_blood:
+            one = dolfinx.fem.Constant(mesh, PETSc.ScalarType(1.0))
+            vol_w = self.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(
+                one * r * dx(T.CELL["parenchyma"]))), op=MPI.SUM)
+            self.parenchyma_volume = c.revolution * vol_w          # V^p [m^3]
+            self.g_shape = assemble_vector(
+                -dt / self.parenchyma_volume * q * r * dx(T.CELL["parenchyma"]))
+        self.sources = []   # (amplitude(t), Vec)
+        for amp, f in terms.get("body_force", ()):
+            self.sources.append((amp, assemble_vector(ufl.dot(f, w) * r * dx)))
+        for name, amp, h in terms.get("traction", ()):
+            self.sources.append((amp, assemble_vector(ufl.dot(h, w) * r * ds(_facet_value(name)))))
+        for amp, s_ in terms.get("fluid_source", ()):
+            self.sources.append((amp, assemble_vector(-dt * s_ * q * r * dx)))
+        for name, amp, m in terms.get("boundary_inflow", ()):
+            self.sources.append((amp, assemble_vector(-dt * m * q * r * ds(_facet_value(name)))))
+
+        # --------------------------------------------- coupling blocks on Sigma
+        if self.sigma:
+            sig_facets = np.concatenate([ft.indices[ft.values == T.FACET[s]] for s in self.sigma])
+            dofs_d = dolfinx.fem.locate_dofs_topological(self.V_d, fdim, sig_facets)
+            dofs_p = dolfinx.fem.locate_dofs_topological(self.V_p, fdim, sig_facets)
+            E_d, own_d = _extraction(self.V_d, self.map_d, W, dofs_d)
+            E_p, own_p = _extraction(self.V_p, self.map_p, W, dofs_p)
+            self.E_d = E_d
+            B = zero_rows(assemble_matrix(Bform), self.bc_dofs)
+            self.inputs["fluid_velocity"] = CouplingInput(
+                "fluid_velocity", self.V_d, own_d, B, "m/s")
+            self.outputs["porous_pressure"] = CouplingOutput(
+                "porous_pressure", self.V_p, own_p, E_p, "Pa")
+            O_v = E_d.copy()
+            O_v.scale(1.0 / dt)
+            self._offset_vec = E_d.createVecLeft()
+            self.outputs["porous_velocity"] = CouplingOutput(
+                "porous_velocity", self.V_d, own_d, O_v, "m/s", self._velocity_offset)
+        self._build_quantities(ct, ft)
+        self.timings["assembly"] = time.perf_counter() - t0
+
+    # ------------------------------------------------------------ helpers
+    def _zero_bc(self, Wsub, facets):
+        Vc, _ = Wsub.collapse()
+        dofs = dolfinx.fem.locate_dofs_topological((Wsub, Vc), self.mesh.topology.dim - 1,
+                                                   np.asarray(facets, dtype=np.int32))
+        zero = dolfinx.fem.Function(Vc)
+        bc = dolfinx.fem.dirichletbc(zero, dofs, Wsub)
+        self._bc_dofs.append((bc, np.asarray(dofs[0], dtype=np.int32)))
+        return bc
+
+    def _velocity_offset(self):
+        """-(1/dt) d_n on the Sigma dofs of the aux P2 space."""
+        self.E_d.mult(compat.petsc_vec(self.previous), self._offset_vec)
+        self._offset_vec.scale(-1.0 / self.dt)
+        return self._offset_vec
+
+    def blood_inflow(self, t: float) -> float:
+        """Q_blood(t) [m^3/s]."""
+        if self._blood_inflow is None:
+            from partitioned.drivers import blood_inflow
+            self._blood_inflow = blood_inflow
+        return float(self._blood_inflow(t))
+
+    def factorize(self):
+        if self._solver is None:
+            t0 = time.perf_counter()
+            super().factorize()
+            self.timings["factorisation"] = time.perf_counter() - t0
+        return self._solver
+
+    # ----------------------------------------------------- block protocol
+    def rhs(self, t: float):
+        """b(t) = R x_n + Q_blood(t) g + sum amp_i(t) s_i, zero at Dirichlet rows."""
+        b = self._b
+        self.R.mult(compat.petsc_vec(self.previous), b)
+        if self.use_blood:
+            b.axpy(self.blood_inflow(t), self.g_shape)
+        for amp, vec in self.sources:
+            b.axpy(float(amp(t)), vec)
+        if self.bc_dofs.size:
+            arr = b.getArray()
+            arr[self.bc_dofs] = 0.0
+        return b
+
+    def solve(self, t: float, inputs: dict | None = None):
+        t0 = time.perf_counter()
+        out = super().solve(t, inputs)
+        self.timings["solve"] = time.perf_counter() - t0
+        return out
+
+    def advance(self):
+        self.previous.x.array[:] = self.solution.x.array
+        self.previous.x.scatter_forward()
+
+    # ------------------------------------------------------------ fields
+    def split(self, which: str = "solution"):
+        """(d, p, phi) collapsed Functions of the solution (or ``previous``)."""
+        f = getattr(self, which)
+        out = []
+        for V, m in ((self.V_d, self.map_d), (self.V_p, self.map_p), (self.V_phi, self.map_phi)):
+            g = dolfinx.fem.Function(V)
+            g.x.array[:] = f.x.array[m]
+            out.append(g)
+        return tuple(out)
+
+    # --------------------------------------------------------------- QoIs
+    def _build_quantities(self, ct, ft):
+        c, dx, ds, dS = self.c, self._dx, self._ds, self._dS
+        r = c.r
+        d, p, _ = ufl.split(self.solution)
+        DG0 = self.lam.function_space
+        one = dolfinx.fem.Function(DG0)
+        one.x.array[:] = 1.0
+        self._one = one
+        self._qforms = {}
+        for region in self.regions:
+            tag = T.CELL[region]
+            self._qforms[f"mean_pressure_{region}"] = (dolfinx.fem.form(p * r * dx(tag)),
+                                                       dolfinx.fem.form(one * r * dx(tag)))
+        self._div_form = dolfinx.fem.form(c.div(d) * r * dx)
+        self._levels = {}
+        for level in T.SPINAL_LEVELS:
+            tag = T.FACET[f"level_{level}"]
+            if tag_present(ft, tag):
+                num = d[1] * r * one * ds(tag) + ufl.avg(d[1] * r * one) * dS(tag)
+                den = r * one * ds(tag) + ufl.avg(r * one) * dS(tag)
+                self._levels[level] = (dolfinx.fem.form(num), dolfinx.fem.form(den))
+
+    def _scalar(self, form):
+        return self.comm.allreduce(dolfinx.fem.assemble_scalar(form), op=MPI.SUM)
+
+    def quantities(self) -> dict:
+        """QoIs of the current solution: ``icp`` [Pa] (absolute mean pore
+        pressure over the parenchyma), ``mean_pressure_<region>`` [Pa]
+        (absolute), ``tissue_volume_change`` = int div d [m^3],
+        ``max_displacement`` [m], ``displacement_<level>`` mean caudocranial
+        (+x[1]) displacement over the level's cross-section [m]."""
+        p0 = self.params["rest_pressure"]
+        q = {}
+        for key, (num, den) in self._qforms.items():
+            q[key] = self._scalar(num) / self._scalar(den) + p0
+        if "mean_pressure_parenchyma" in q:
+            q["icp"] = q["mean_pressure_parenchyma"]
+        q["tissue_volume_change"] = self.c.revolution * self._scalar(self._div_form)
+        gdim = self.mesh.geometry.dim
+        dvals = self.solution.x.array[self.map_d].reshape(-1, gdim)
+        local = float(np.sqrt((dvals ** 2).sum(axis=1)).max()) if dvals.size else 0.0
+        q["max_displacement"] = self.comm.allreduce(local, op=MPI.MAX)
+        for level, (num, den) in self._levels.items():
+            q[f"displacement_{level}"] = self._scalar(num) / self._scalar(den)
+        return q
+
+    # --------------------------------------------------------- checkpoint
+    def _dof_labels(self):
+        """Owned W dofs: (local index, label, coordinates); label = displacement
+        component 0..gdim-1, gdim for p, gdim+1 for phi."""
+        nW = self.W.dofmap.index_map.size_local
+        gdim = self.mesh.geometry.dim
+        idx, lab, xyz = [], [], []
+        for k, (V, m) in enumerate(((self.V_d, self.map_d), (self.V_p, self.map_p),
+                                    (self.V_phi, self.map_phi))):
+            bs = V.dofmap.index_map_bs
+            X = V.tabulate_dof_coordinates()
+            nb = X.shape[0]
+            for comp in range(bs):
+                loc = m[np.arange(nb) * bs + comp]
+                keep = loc < nW
+                idx.append(loc[keep])
+                lab.append(np.full(int(keep.sum()), comp if k == 0 else gdim + k - 1))
+                xyz.append(X[keep])
+        return np.concatenate(idx), np.concatenate(lab), np.concatenate(xyz)
+
+    def save_checkpoint(self, group):
+        """Write the previous-step state (d_n, p_n, phi_n) into an h5py group.
+
+        Collective; the data are gathered to rank 0, which alone writes
+        (``group`` may be None on the other ranks). Values are stored with
+        their dof coordinates, so a checkpoint loads on any process count."""
+        idx, lab, xyz = self._dof_labels()
+        vals = self.previous.x.array[idx]
+        parts = self.comm.gather((lab, xyz, vals), root=0)
+        if self.comm.rank == 0:
+            lab = np.concatenate([p_[0] for p_ in parts])
+            xyz = np.concatenate([p_[1] for p_ in parts])
+            vals = np.concatenate([p_[2] for p_ in parts])
+            for key, arr in (("label", lab), ("coordinates", xyz), ("values", vals)):
+                if key in group:
+                    del group[key]
+                group.create_dataset(key, data=arr)
+            group.attrs["mode"] = self.mode
+            group.attrs["dt"] = self.dt
+
+    def load_checkpoint(self, group):
+        """Read a state written by :meth:`save_checkpoint` into d_n, p_n, phi_n
+        (and the current solution). Collective; rank 0 reads."""
+        from scipy.spatial import cKDTree
+        data = None
+        if self.comm.rank == 0:
+            data = (np.asarray(group["label"]), np.asarray(group["coordinates"]),
+                    np.asarray(group["values"]))
+        lab_s, xyz_s, vals_s = self.comm.bcast(data, root=0)
+        idx, lab, xyz = self._dof_labels()
+        scale = max(float(np.abs(xyz_s).max()), 1e-300) if xyz_s.size else 1.0
+        for label in np.unique(lab):
+            sel_s = lab_s == label
+            sel = lab == label
+            tree = cKDTree(xyz_s[sel_s])
+            dist, j = tree.query(xyz[sel])
+            if dist.size and dist.max() > 1e-10 * scale:
+                raise ValueError("poroelastic checkpoint does not match this mesh "
+                                 f"(dof distance {dist.max():.3e})")
+            self.previous.x.array[idx[sel]] = vals_s[sel_s][j]
+        self.previous.x.scatter_forward()
+        self.solution.x.array[:] = self.previous.x.array
