@@ -213,8 +213,9 @@ def test_channel(cache, mode, r_inner):
 
 # --------------------------------------------------------------------- 3D cns
 def test_cns_3d_coarsest(cache):
-    """Full 3D CNS at refinement -3 (~12k tets, ~1-2 s)."""
-    b = build_mesh("cns", "3d", refinement=-3, cache_dir=cache)
+    """Full 3D CNS at refinement -2 (~50k tets, a few s; -3 meshes with gmsh 4.8
+    but not with gmsh 4.13)."""
+    b = build_mesh("cns", "3d", refinement=-2, cache_dir=cache)
     r = mesh_report(b)
     for name in tags.CELL:
         assert r["cells"][name]["volume"] > 0, name
