@@ -21,8 +21,13 @@ if [ ${#missing[@]} -gt 0 ]; then
   fi
   echo "bootstrap: installing ${missing[*]} (first run only, a few minutes)" >&2
   export DEBIAN_FRONTEND=noninteractive
-  apt-get update -qq >&2
-  apt-get install -y -qq -o Dpkg::Use-Pty=0 --no-install-recommends "${missing[@]}" >&2
+  log=/var/log/partitioned-bootstrap.log
+  if ! { apt-get update -qq && apt-get install -y -qq -o Dpkg::Use-Pty=0 \
+         --no-install-recommends "${missing[@]}"; } >"$log" 2>&1; then
+    tail -n 30 "$log" >&2
+    echo "bootstrap: apt-get failed (full log: $log)" >&2
+    exit 1
+  fi
 fi
 
 # One venv per interpreter version, so the same checkout can be used under
