@@ -102,6 +102,13 @@ def geometry_dofmap(mesh) -> np.ndarray:
     return dm.array.reshape(-1, dm.links(0).size)
 
 
+def meshtags_comm(tags):
+    """The MPI communicator of a MeshTags (0.5: tags.mesh; 0.9: tags.topology)."""
+    if LEGACY:
+        return tags.mesh.comm
+    return tags.topology.comm
+
+
 def write_meshtags(xdmf, mesh, tags):
     if LEGACY:
         xdmf.write_meshtags(tags)

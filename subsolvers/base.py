@@ -80,7 +80,7 @@ class SubmeshData:
 def tag_present(tags, value: int) -> bool:
     """Whether any process holds an entity with this tag value."""
     local = int(np.any(tags.values == value)) if tags is not None else 0
-    comm = tags.mesh.comm if tags is not None else MPI.COMM_WORLD
+    comm = compat.meshtags_comm(tags) if tags is not None else MPI.COMM_WORLD
     return comm.allreduce(local, op=MPI.MAX) > 0
 
 
