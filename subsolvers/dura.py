@@ -1,0 +1,425 @@
+"""Spinal dura mater: a linear elastic membrane on the epidural fat (Γ^d).
+
+The seed's membrane (section "Spinal dura mater elasticity", Appendix
+"Weak form of the 2D linear elastic equations for the spinal dura mater"):
+plane stress augmented by transverse shear (Figueroa et al. 2006), loaded by
+the CSF traction, the pre-traction and the normal elastic support of the
+epidural fat,
+
+    ρ^d ∂u^d/∂t − ∇_τ·σ^d = (t^f + t^pre + t^e)/ξ,    t^e = −k^e (n⊗n) d^d,
+
+    σ^d = λ^d (∇_τ·d) I + μ^d (J^plane + J^planeᵀ) + k^d μ^d (J^shear + J^shearᵀ),
+    J^plane = P^τ ∇_τd P^τ,  J^shear = P^τ ∇_τd P^n + P^n ∇_τd P^τ.
+
+Unknown: the velocity u^d [m/s] (P2 vector, gdim components) on the facet
+mesh of Γ^d (a curve in the axisymmetric meridian plane, a surface in 3D);
+backward Euler with d^d = d_n + dt u^d [m]. One step's rows are
+
+    (ξρ^d/dt) M (u − u_n) + K (d_n + dt u) = F(t) − f,
+
+with M the mass, K the membrane + support stiffness and F(t) optional
+prescribed loads (shape vectors × amplitudes), i.e. in the block protocol of
+:mod:`subsolvers.base`
+
+    A = ξρ^d/dt M + dt K,   b(t) = ξρ^d/dt M u_n − K d_n + Σ_i a_i(t) F_i,
+    A u + B f = b,          B = identity (rows at held dofs zeroed).
+
+Every integral carries the coordinate weight ``c.r`` (r in axisymmetric mode,
+without the 2π that every term shares).
+
+**Coupling, sign convention.** Input ``fluid_reaction`` (``f``, [N] in 3D,
+[N/rad] = [N/m·m] per radian in axisymmetric mode, nodal, in this solver's
+own P2 vector space): the *fluid's residual at its Γ^d velocity dofs*,
+``f_i = G^f(u^f, p^f; φ_i)``, i.e. the fluid weak form (with its own ``r``
+weight) tested with the basis function of Γ^d node ``i`` — the consistent
+reaction the fluid needs to hold its Dirichlet data. For a smooth solution
+``f_i = ∫ φ_i·σ^f n^f r ds = −∫ φ_i·t^f r ds`` (n^f outward from the fluid),
+so a positive fluid pressure gives ``f·(outward) < 0`` and pushes the
+membrane outward through ``−B f``. Adding the dura rows and the fluid rows at
+Γ^d gives exactly the seed's shared-velocity weak form G^f + G^d.
+Output ``dura_velocity`` (``O`` = identity on every dof of the space, [m/s]):
+the fluid takes it as Dirichlet data on Γ^d. Both live on all owned nodes of
+this solver's space (``dofs`` are blocked node indices; each node carries
+gdim components).
+
+**Pre-traction.** The rest pressure p_0 is balanced by t^pre = −p_0 n (seed
+sec. "Initial and boundary conditions"); by default every pressure is a
+deviation from p_0 (DESIGN sec. 5) and t^pre cancels with the p_0 part of t^f.
+The term ``"pre_traction"`` adds it explicitly (−p_0 × the pressure shape
+vector) for a fluid solved in absolute pressure.
+
+**Normal.** ``ufl.CellNormal`` of a facet mesh flips sign per cell and per
+process (DOLFINX_NOTES). Every stiffness term is even in n (P^n = n⊗n,
+P^τ = I − n⊗n, (n·d)(n·v)), so it is sign-safe. Odd quantities (a pressure
+load, the enclosed-volume change) use the outward normal
+``n_out = sign(n·ref) n`` with a reference vector field pointing away from
+the axis (axisymmetric: (r, 0)) or the centreline (3D default: away from the
+x[2] axis, (x, y, 0)); pass ``outward_reference`` for another geometry.
+"""
+from __future__ import annotations
+
+from typing import Callable, Iterable, Mapping
+
+import numpy as np
+import ufl
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import dolfinx
+import dolfinx.fem
+
+from partitioned import compat
+from partitioned import parameters as P
+from partitioned import tags as T
+from subsolvers.base import (CouplingInput, CouplingOutput, SubmeshData, Subsolver,
+                             assemble_matrix, assemble_vector, require_tags, zero_rows)
+from subsolvers.coordinates import Coordinates
+
+#: terms switched on by default
+DEFAULT_TERMS = ("inertia", "membrane", "shear", "support")
+#: every known term
+ALL_TERMS = DEFAULT_TERMS + ("pre_traction",)
+#: the Dirichlet (held) ends of the membrane: cranial attachment and Γ^e
+DEFAULT_HELD = ("rigid_wall", "dura_end")
+
+
+def _resolve_terms(terms) -> set:
+    if terms is None:
+        out = set(DEFAULT_TERMS)
+    elif isinstance(terms, Mapping):
+        out = set(DEFAULT_TERMS)
+        for k, on in terms.items():
+            (out.add if on else out.discard)(k)
+    else:
+        out = set(terms)
+    unknown = out - set(ALL_TERMS)
+    if unknown:
+        raise ValueError(f"dura: unknown terms {sorted(unknown)}; known: {ALL_TERMS}")
+    return out
+
+
+def default_reference(mode: str, gdim: int) -> Callable:
+    """Outward reference direction x -> (gdim, N) array: away from the axis
+    (axisymmetric, and 2D planar: away from x[0] = 0) or from the x[2] axis (3D)."""
+    if mode == "axisymmetric" or gdim == 2:
+        return lambda x: np.vstack((x[0], np.zeros_like(x[0])))
+    return lambda x: np.vstack((x[0], x[1], np.zeros_like(x[0])))
+
+
+class DuraSolver(Subsolver):
+    """Membrane subsolver on Γ^d (see the module docstring for the model).
+
+    Parameters
+    ----------
+    submesh : SubmeshData whose ``mesh`` is the facet mesh of Γ^d (tdim =
+        gdim − 1) and whose ``facet_tags`` (vertices in 2D, edges in 3D) mark
+        the held ends (default ``rigid_wall`` and ``dura_end``, u = 0 there)
+        and, optionally, spinal levels ``level_*`` for QoIs.
+    mode : ``"axisymmetric"`` or ``"cartesian"``.
+    params : name -> float (parameters.TABLE names, SI); missing entries take
+        the Table 1 defaults.
+    dt : time step [s].
+    terms : None (``DEFAULT_TERMS``), an iterable of term names, or a mapping
+        name -> bool applied over the defaults. Terms: ``inertia`` (ξρ^d ∂u/∂t),
+        ``membrane`` (plane stress, incl. hoop strain), ``shear`` (k^d μ^d
+        transverse shear), ``support`` (epidural fat k^e), ``pre_traction``.
+    petsc_options : extra options of the direct solver.
+    held : facet-tag names where u = 0 (all required: MissingTagError).
+    pressure : optional prescribed normal pressure p(t) [Pa] on the membrane
+        (positive pushes outward), for standalone use and tests.
+    outward_reference : x -> (gdim, N) array, the direction "outward" is
+        measured against (see :func:`default_reference`).
+    """
+
+    name = "dura"
+
+    def __init__(self, submesh: SubmeshData, mode: str, params: Mapping, dt: float,
+                 terms=None, petsc_options=None, *, held: Iterable[str] = DEFAULT_HELD,
+                 pressure: Callable[[float], float] | None = None,
+                 outward_reference: Callable | None = None):
+        super().__init__(petsc_options)
+        mesh = submesh.mesh
+        self.submesh = submesh
+        self.mesh = mesh
+        self.comm = mesh.comm
+        self.dt = float(dt)
+        self.terms = _resolve_terms(terms)
+        self.params = {**P.DEFAULTS, **dict(params)}
+        tdim, gdim = mesh.topology.dim, mesh.geometry.dim
+        if tdim != gdim - 1:
+            raise ValueError(f"dura: expects a facet mesh (tdim = gdim - 1), got tdim={tdim}, gdim={gdim}")
+        self.c = c = Coordinates(mesh, mode)
+        self.mode = c.mode
+        self.gdim = gdim
+        self.held = tuple(held)
+        ftags = submesh.facet_tags
+        require_tags(self.name, ftags, self.held, "facet")
+
+        # ------------------------------------------------------------ spaces
+        self.W = W = compat.function_space(mesh, ("Lagrange", 2, (gdim,)))
+        self.bs = W.dofmap.index_map_bs
+        self.n_owned = W.dofmap.index_map.size_local
+        self.solution = dolfinx.fem.Function(W, name="dura_velocity")  # u [m/s]
+        self.u_n = dolfinx.fem.Function(W, name="dura_velocity_previous")
+        self.d_n = dolfinx.fem.Function(W, name="dura_displacement_previous")
+        self.d = dolfinx.fem.Function(W, name="dura_displacement")  # d_n + dt u
+        self._ref_fn = outward_reference or default_reference(self.mode, gdim)
+        self.reference = dolfinx.fem.Function(W, name="outward_reference")
+        self.reference.interpolate(self._ref_fn)
+        self.reference.x.scatter_forward()
+
+        # held dofs (blocked node indices, local incl. ghosts) -> unrolled owned rows
+        fdim = tdim - 1
+        mesh.topology.create_connectivity(fdim, tdim)
+        held_entities = np.unique(np.concatenate(
+            [ftags.find(T.FACET[name]) for name in self.held] or [np.zeros(0, np.int32)]
+        )).astype(np.int32) if self.held else np.zeros(0, np.int32)
+        held_nodes = dolfinx.fem.locate_dofs_topological(W, fdim, held_entities)
+        self.held_nodes = np.asarray(held_nodes, dtype=np.int32)
+        rows = (self.bs * self.held_nodes[:, None] + np.arange(self.bs)[None, :]).ravel()
+        self.held_rows = rows[rows < self.n_owned * self.bs].astype(np.int32)
+
+        # --------------------------------------------------------- constants
+        p = self.params
+        lam, mu = P.lame_dura(p["dura_youngs_modulus"], p["dura_poisson_ratio"])
+        self.lame = (lam, mu)
+        self.k_e = P.epidural_support(p)
+        # fem.Constant keeps the generated code independent of the values
+        # (one JIT compile serves every parameter set and dt).
+        const = lambda v: dolfinx.fem.Constant(mesh, PETSc.ScalarType(v))  # noqa: E731
+        self._xi = const(p["dura_thickness"])
+        self._rho = const(p["dura_density"])
+        self._lam = const(lam)
+        self._mu = const(mu)
+        self._kd = const(p["dura_shear_correction"])
+        self._ke = const(self.k_e)
+
+        # ------------------------------------------------------------- forms
+        u, v = ufl.TrialFunction(W), ufl.TestFunction(W)
+        # Sign-safe: n enters only through n⊗n and I − n⊗n below.
+        self.n = n = ufl.CellNormal(mesh)
+        r = c.r
+        dx = ufl.dx(domain=mesh)
+        self._forms = {}
+        mass = self._xi * self._rho * ufl.inner(u, v) * r * dx
+        k_form = None
+        if self.terms & {"membrane", "shear"}:
+            k_form = self._xi * ufl.inner(self.stress(u), c.grad(v)) * r * dx
+        if "support" in self.terms:
+            ks = self._ke * ufl.dot(n, u) * ufl.dot(n, v) * r * dx
+            k_form = ks if k_form is None else k_form + ks
+        self.M = assemble_matrix(mass) if "inertia" in self.terms else None
+        self.K = assemble_matrix(k_form) if k_form is not None else None
+        if self.M is None and self.K is None:
+            raise ValueError("dura: no term left (need inertia and/or stiffness)")
+        self._assemble_A()
+
+        # outward normal for odd quantities (pressure load, volume change)
+        self.n_out = ufl.sign(ufl.dot(n, self.reference)) * n
+        self.pressure_shape = assemble_vector(ufl.dot(self.n_out, v) * r * dx)  # [m^2] per Pa
+        e_rad = self.reference / ufl.sqrt(ufl.dot(self.reference, self.reference))
+        self.radial_shape = assemble_vector(ufl.dot(e_rad, v) * r * dx)
+        one = dolfinx.fem.Constant(mesh, PETSc.ScalarType(1.0))
+        self.weighted_area = self.comm.allreduce(
+            dolfinx.fem.assemble_scalar(dolfinx.fem.form(one * r * dx)), op=MPI.SUM)
+
+        self._loads: list[tuple[PETSc.Vec, Callable[[float], float]]] = []
+        if pressure is not None:
+            self._loads.append((self.pressure_shape, pressure))
+        if "pre_traction" in self.terms:
+            p0 = p["rest_pressure"]
+            self._loads.append((self.pressure_shape, lambda t: -p0))
+
+        # ----------------------------------------------------- coupling data
+        owned_nodes = np.arange(self.n_owned, dtype=np.int32)
+        B = self._identity()
+        zero_rows(B, self.held_rows)
+        self.B = B
+        self.O = self._identity()
+        self.inputs["fluid_reaction"] = CouplingInput(
+            "fluid_reaction", W, owned_nodes, B, "N (axisymmetric: N/rad)")
+        self.outputs["dura_velocity"] = CouplingOutput(
+            "dura_velocity", W, owned_nodes, self.O, "m/s")
+
+        # node data for QoIs/checkpoints
+        self._x_nodes = W.tabulate_dof_coordinates()
+        ref = np.asarray(self._ref_fn(self._x_nodes.T), dtype=float).T  # (nodes, gdim)
+        norm = np.linalg.norm(ref, axis=1)
+        self._e_rad_nodes = ref / np.where(norm > 0, norm, 1.0)[:, None]
+        self._levels = {}
+        for name, value in T.FACET.items():
+            if name.startswith("level_") and ftags is not None:
+                ents = ftags.find(value)
+                if self.comm.allreduce(len(ents), op=MPI.SUM) > 0:
+                    nodes = dolfinx.fem.locate_dofs_topological(W, fdim, ents)
+                    nodes = np.asarray(nodes)
+                    self._levels[name[len("level_"):]] = nodes[nodes < self.n_owned]
+
+    # ----------------------------------------------------------- physics
+    def stress(self, d):
+        """σ^d(d) [Pa] as a 3x3 (axisymmetric, cylindrical frame) or gdim x gdim
+        tensor; ∇_τ d = c.grad(d) (tangential on a facet mesh, with hoop strain)."""
+        c, n = self.c, self.n
+        G = c.grad(d)
+        Pt = c.tangent_projector(n)
+        Pn = c.normal_projector(n)
+        sigma = 0
+        if "membrane" in self.terms:
+            Jp = Pt * G * Pt
+            sigma = self._lam * ufl.tr(G) * c.identity() + self._mu * (Jp + Jp.T)
+        if "shear" in self.terms:
+            Js = Pt * G * Pn + Pn * G * Pt
+            sigma = sigma + self._kd * self._mu * (Js + Js.T)
+        return sigma
+
+    def _assemble_A(self):
+        dt = self.dt
+        if self.M is not None:
+            A = self.M.copy()
+            A.scale(1.0 / dt)
+            if self.K is not None:
+                A.axpy(dt, self.K, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+        else:
+            A = self.K.copy()
+            A.scale(dt)
+        start = A.getOwnershipRange()[0]
+        A.zeroRowsColumns(self.held_rows + start, diag=1.0)
+        self.A = A
+
+    def _identity(self):
+        nloc = self.n_owned * self.bs
+        N = self.W.dofmap.index_map.size_global * self.bs
+        start = self.comm.exscan(nloc) or 0
+        indptr = np.arange(nloc + 1, dtype=PETSc.IntType)
+        cols = np.arange(start, start + nloc, dtype=PETSc.IntType)
+        M = PETSc.Mat().createAIJWithArrays(((nloc, N), (nloc, N)),
+                                            (indptr, cols, np.ones(nloc, dtype=PETSc.ScalarType)),
+                                            comm=self.comm)
+        M.assemble()
+        return M
+
+    def add_load(self, load, amplitude: Callable[[float], float] = lambda t: 1.0):
+        """Add a prescribed load ``amplitude(t) * F`` to the right-hand side;
+        ``load`` is a linear form in a test function of ``self.W`` (assembled
+        once here) or an assembled PETSc Vec [N, axisymmetric: N/rad]."""
+        vec = load if isinstance(load, PETSc.Vec) else assemble_vector(load)
+        self._loads.append((vec, amplitude))
+        return vec
+
+    # -------------------------------------------------------- protocol
+    def rhs(self, t: float):
+        b = self.A.createVecLeft()
+        b.set(0.0)
+        if self.M is not None:
+            self.M.mult(compat.petsc_vec(self.u_n), b)
+            b.scale(1.0 / self.dt)
+        if self.K is not None:
+            tmp = self.K.createVecLeft()
+            self.K.mult(compat.petsc_vec(self.d_n), tmp)
+            b.axpy(-1.0, tmp)
+            tmp.destroy()
+        for vec, amp in self._loads:
+            b.axpy(float(amp(t)), vec)
+        # b is not ghosted: its array is the owned part (localForm would be empty in parallel)
+        arr = b.getArray()
+        arr[self.held_rows] = 0.0
+        return b
+
+    def solve(self, t: float, inputs: dict | None = None):
+        out = super().solve(t, inputs)
+        self._update_displacement()
+        return out
+
+    def _update_displacement(self):
+        self.d.x.array[:] = self.d_n.x.array + self.dt * self.solution.x.array
+
+    def advance(self):
+        # self.d was set by the last solve: d_n + dt u
+        self.d_n.x.array[:] = self.d.x.array
+        self.u_n.x.array[:] = self.solution.x.array
+
+    def set_state(self, velocity=None, displacement=None):
+        """Set the previous-step state (u_n, d_n) from callables x -> (gdim, N)
+        or Functions of ``self.W``; the current u is set to u_n."""
+        for fn, val in ((self.u_n, velocity), (self.d_n, displacement)):
+            if val is None:
+                continue
+            if isinstance(val, dolfinx.fem.Function):
+                fn.x.array[:] = val.x.array
+            else:
+                fn.interpolate(val)
+            fn.x.scatter_forward()
+        self.solution.x.array[:] = self.u_n.x.array
+        self.d.x.array[:] = self.d_n.x.array
+
+    # ------------------------------------------------------------- QoIs
+    def qoi(self) -> dict:
+        """Quantities of the current displacement d = d_n + dt u:
+        max/mean radial displacement [m], enclosed-volume change [m^3]
+        (revolution × ∫ d·n_out r ds: volume gained inside the membrane) and
+        the mean radial displacement [m] at tagged spinal levels."""
+        dvec = compat.petsc_vec(self.d)
+        arr = self.d.x.array.reshape(-1, self.bs)[: self.n_owned]
+        radial = np.sum(arr * self._e_rad_nodes[: self.n_owned, : self.bs], axis=1)
+        local_max = radial.max() if radial.size else -np.inf
+        out = {
+            "max_radial_displacement": self.comm.allreduce(float(local_max), op=MPI.MAX),
+            "mean_radial_displacement": self.radial_shape.dot(dvec) / self.weighted_area,
+            "volume_change": self.c.revolution * self.pressure_shape.dot(dvec),
+        }
+        for level, nodes in self._levels.items():
+            s = self.comm.allreduce(float(radial[nodes].sum()), op=MPI.SUM)
+            k = self.comm.allreduce(len(nodes), op=MPI.SUM)
+            out[f"radial_displacement_{level}"] = s / k
+        return out
+
+    # ------------------------------------------------------ checkpoints
+    def _gather_nodes(self, arrays):
+        xs = self.comm.gather(self._x_nodes[: self.n_owned], root=0)
+        data = [self.comm.gather(a.reshape(-1, self.bs)[: self.n_owned], root=0) for a in arrays]
+        if self.comm.rank != 0:
+            return None, None
+        return np.concatenate(xs), [np.concatenate(d) for d in data]
+
+    def save_checkpoint(self, group):
+        """Write (u_n, d_n, u) into an h5py group. Collective; only rank 0
+        writes (``group`` may be None on the other ranks). Values are keyed by
+        node coordinates, so a checkpoint loads on any number of processes."""
+        x, data = self._gather_nodes([self.u_n.x.array, self.d_n.x.array, self.solution.x.array])
+        if self.comm.rank == 0:
+            for key in ("x", "u_n", "d_n", "u"):
+                if key in group:
+                    del group[key]
+            group["x"] = x
+            group["u_n"], group["d_n"], group["u"] = data
+            group.attrs["dt"] = self.dt
+            group.attrs["mode"] = self.mode
+
+    def load_checkpoint(self, group):
+        """Read a checkpoint written by :meth:`save_checkpoint` (collective;
+        rank 0 reads). Raises if the nodes do not match this mesh."""
+        from scipy.spatial import cKDTree
+        if self.comm.rank == 0:
+            payload = (np.asarray(group["x"]), np.asarray(group["u_n"]),
+                       np.asarray(group["d_n"]), np.asarray(group["u"]))
+        else:
+            payload = None
+        x, u_n, d_n, u = self.comm.bcast(payload, root=0)
+        # owned nodes only (ghost node coordinates of a submesh are not
+        # reliable on 0.5.2); ghosts are filled by a scatter
+        mine = self._x_nodes[: self.n_owned]
+        dist, idx = cKDTree(x).query(mine) if len(mine) else (np.zeros(0), np.zeros(0, int))
+        scale = max(float(np.abs(x).max()), 1e-300)
+        bad = int(dist.size > 0 and dist.max() > 1e-10 * scale)
+        if self.comm.allreduce(bad, op=MPI.MAX):
+            raise ValueError("dura: checkpoint nodes do not match this mesh")
+        for fn, val in ((self.u_n, u_n), (self.d_n, d_n), (self.solution, u)):
+            fn.x.array[: self.n_owned * self.bs] = val[idx].ravel()
+            fn.x.scatter_forward()
+        # the state is the accepted (advanced) one: the current d is d_n
+        self.d.x.array[:] = self.d_n.x.array
+
+    def destroy(self):
+        if self._solver is not None:
+            self._solver.destroy()
+            self._solver = None
