@@ -341,6 +341,7 @@ class PoroelasticSolver(Subsolver):
             self.outputs["porous_velocity"] = CouplingOutput(
                 "porous_velocity", self.V_d, own_d, O_v, "m/s", self._velocity_offset)
         self._build_quantities(ct, ft)
+        self.pressure_level_free = self._pressure_level_free(ft, storage, alpha)
         self.timings["assembly"] = time.perf_counter() - t0
 
     # ------------------------------------------------------------ helpers
@@ -352,6 +353,27 @@ class PoroelasticSolver(Subsolver):
         bc = dolfinx.fem.dirichletbc(zero, dofs, Wsub)
         self._bc_dofs.append((bc, np.asarray(dofs[0], dtype=np.int32)))
         return bc
+
+    def _pressure_level_free(self, ft, storage, alpha) -> bool:
+        """Whether A alone is singular: with c = 0 and alpha = 1, shifting p
+        and phi by the same constant changes the momentum rows by
+        -C int_{boundary minus Sigma} w . n, which vanishes when that boundary
+        is clamped or the axis (w . n = 0 or r = 0), and the p and phi rows
+        not at all. With no drained facet, the pore-pressure level is then
+        fixed only by the fluid (the monolithic system is fine, this
+        subsolver's own factorisation is not)."""
+        if storage != 0.0 or alpha != 1.0 or self.terms.get("drained"):
+            return False
+        fdim = self.mesh.topology.dim - 1
+        bnd = dolfinx.mesh.locate_entities_boundary(self.mesh, fdim,
+                                                    lambda x: np.full(x.shape[1], True))
+        fixed = [T.FACET[s] for s in self.sigma] + [_facet_value(f) for f in self.terms.get("clamped", ())]
+        if self.has_axis:
+            fixed.append(T.FACET["axis_porous"])
+        tagged = ft.indices[np.isin(ft.values, fixed)]
+        nloc = self.mesh.topology.index_map(fdim).size_local
+        other = np.setdiff1d(bnd[bnd < nloc], tagged)
+        return self.comm.allreduce(int(other.size), op=MPI.SUM) == 0
 
     def _velocity_offset(self):
         """-(1/dt) d_n on the Sigma dofs of the aux P2 space."""
@@ -368,6 +390,14 @@ class PoroelasticSolver(Subsolver):
 
     def factorize(self):
         if self._solver is None:
+            if self.pressure_level_free:
+                from subsolvers.linear_solver import LinearSolverError
+                raise LinearSolverError(
+                    f"{self.name}: with storage_coefficient = 0 and biot_coefficient = 1 and "
+                    "no drained facet, the pore-pressure level of the tissue is set only by "
+                    "the fluid (Sigma normal traction = p^p); this subsolver's matrix is "
+                    "singular on its own (MUMPS would return a meaningless pressure level). "
+                    "Use the monolithic solver, a storage coefficient > 0, or a drained facet.")
             t0 = time.perf_counter()
             super().factorize()
             self.timings["factorisation"] = time.perf_counter() - t0

@@ -106,6 +106,29 @@ def test_no_locking_and_zero_storage(mode):
         assert all(math.isfinite(v) for v in err.values())
 
 
+def test_zero_storage_unit_biot_is_refused():
+    """c = 0, alpha = 1 and only Sigma/clamped/axis boundary: the pressure
+    level is a null mode of A (MUMPS does not notice: it returned an ICP of
+    1e13 Pa); the factorisation refuses, while building the blocks (for the
+    monolithic system) still works. Terzaghi (c = 0, alpha = 1, drained top)
+    is not refused (test_terzaghi)."""
+    from subsolvers.linear_solver import LinearSolverError
+    prm = dict(DEFAULTS, storage_coefficient=0.0)
+    for mode in MODES:
+        s = PoroelasticSolver(V.mms_mesh(mode, 2), mode, prm, 0.0125,
+                              terms={"clamped": ["porous_outer"]})
+        assert s.pressure_level_free and s.inputs
+        with pytest.raises(LinearSolverError, match="singular"):
+            s.solve(0.0125)
+    # a free (untagged) boundary fixes the level
+    tol = 1e-10
+    sub = V.tagged_box("cartesian", 2, facets={"porous_outer": lambda x: np.abs(x[1]) < tol,
+                                               "sigma_cranial": lambda x: np.abs(x[1] - 1) < tol})
+    s = PoroelasticSolver(sub, "cartesian", prm, 0.0125, terms={"clamped": ["porous_outer"]})
+    assert not s.pressure_level_free
+    s.solve(0.0125)
+
+
 # ---------------------------------------------------------- coupling blocks
 def _blocks_solver(mode, gdim=2):
     if gdim == 3:
@@ -177,6 +200,54 @@ def test_coupling_blocks(mode, gdim):
         assert np.allclose(out["porous_pressure"].array[pdofs], sol[s.map_p[pdofs]], rtol=0, atol=0)
         s.advance()
     ksp.destroy()
+
+
+def _cns_porous():
+    from partitioned.geometry import build_mesh, extract_submesh
+    from subsolvers.base import SubmeshData
+    b = extract_submesh(build_mesh("cns", "axisymmetric"), ["porous"])
+    return SubmeshData(b.mesh, b.cell_tags, b.facet_tags)
+
+
+@pytest.mark.parametrize("case", ["mms-cartesian", "mms-axisymmetric", "cns-axisymmetric"])
+def test_volume_balance(case):
+    """Summing the p rows (q = 1) with alpha = 1 gives the discrete ISF
+    balance  c dP + dt int_Sigma u^f . n^p = dt Q_blood(t),  P = int p dV,
+    exactly (the divergence theorem holds for the P2 displacement; the axis
+    has r = 0; clamped facets have d - d_n = 0). Checks the source
+    normalisation by the physical V^p, the 2*pi and the Sigma flux signs on
+    the lead's CNS porous submesh too."""
+    if case.startswith("mms"):
+        mode = case.split("-")[1]
+        sub, terms = V.mms_mesh(mode, 4), {"clamped": ["porous_outer"]}
+    else:
+        mode, sub, terms = "axisymmetric", _cns_porous(), {}
+    prm = dict(DEFAULTS, storage_coefficient=1e-4)
+    Q = lambda t: 3e-6 * (1 + t)  # noqa: E731  [m^3/s]
+    s = PoroelasticSolver(sub, mode, prm, 0.0125, terms=terms, blood_inflow=Q)
+    if case.startswith("cns"):
+        assert set(s.sigma) == set(T.SIGMA) and len(s.regions) == 3
+    uf = dolfinx.fem.Function(s.V_d)
+    x = ufl.SpatialCoordinate(sub.mesh)
+    uf.interpolate(compat.expression(ufl.as_vector((1e-5 * (1 + x[1]), 2e-5 * x[0])), s.V_d))
+    n = ufl.FacetNormal(sub.mesh)
+    ds = ufl.Measure("ds", domain=sub.mesh, subdomain_data=sub.facet_tags)
+    flux = sum(s.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(
+        ufl.dot(uf, n) * s.c.r * ds(T.FACET[name]))), op=MPI.SUM) for name in s.sigma)
+    flux *= s.c.revolution
+    p = ufl.split(s.solution)[1]
+    P_form = dolfinx.fem.form(p * s.c.r * ufl.dx(domain=sub.mesh))
+    P_old = 0.0
+    t = 0.0
+    for _ in range(2):
+        t += s.dt
+        s.solve(t, {"fluid_velocity": compat.petsc_vec(uf)})
+        P = s.c.revolution * s.comm.allreduce(dolfinx.fem.assemble_scalar(P_form), op=MPI.SUM)
+        lhs = prm["storage_coefficient"] * (P - P_old) + s.dt * flux
+        assert lhs == pytest.approx(s.dt * Q(t), rel=1e-8), (lhs, s.dt * Q(t))
+        assert abs(s.dt * flux) > 0.1 * abs(s.dt * Q(t))   # both terms matter
+        P_old = P
+        s.advance()
 
 
 # ---------------------------------------------------------------- tags
