@@ -104,6 +104,22 @@ def test_hoop_strain_sets_compliance():
     s.destroy()
 
 
+def test_cylinder_3d_matches_closed_form():
+    """A short held cylinder (L = 50 mm ≈ 12ℓ) in 3D on flat triangles
+    against the same closed form: the faceted circle underestimates the
+    radius by O(h²/R²) and the hoop stiffness ∝ 1/R², so the error is
+    geometric, ~0.9 % at h = 4 mm and ~0.5 % at h = 2 mm measured; tolerance
+    1.5 % at h = 2 mm (the hoop term alone is 95 % of the stiffness, so any
+    error in the 3D tangent projector or membrane stress would be far
+    larger), and the error must decrease with h."""
+    coarse = V.pressurised_cylinder_3d(h=4e-3)
+    fine = V.pressurised_cylinder_3d(h=2e-3)
+    assert fine["w_mid_error"] < 1.5e-2, fine
+    assert fine["volume_error"] < 1.5e-2, fine
+    assert fine["w_mid_error"] < coarse["w_mid_error"], (coarse, fine)
+    assert fine["volume_error"] < coarse["volume_error"], (coarse, fine)
+
+
 # ----------------------------------------------------------------- inertia
 def test_free_oscillation_on_foundation():
     """Inertia + k^e only: every node follows the scalar backward-Euler

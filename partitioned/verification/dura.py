@@ -341,7 +341,8 @@ def timing(mode: str = "axisymmetric", n: int | None = None, repeats: int = 5) -
     axisymmetric — the 600 mm generator line with n P2 elements (default
     2000); cartesian — a square patch of 2 n² triangles (default n = 50,
     5000 triangles). Reports assembly (forms → A, B, O, shapes), MUMPS
-    factorisation, one rhs build, one back-substitution (mean of repeats)."""
+    factorisation, one rhs build, one checked back-substitution and one
+    full solve() (rhs + coupling input + back-substitution + outputs), means of repeats."""
     from subsolvers.dura import DuraSolver
     comm = MPI.COMM_WORLD
     if mode == "axisymmetric":
@@ -360,14 +361,21 @@ def timing(mode: str = "axisymmetric", n: int | None = None, repeats: int = 5) -
         b = solver.rhs(0.1)
         b.destroy()
     t3 = time.perf_counter()
+    b = solver.rhs(0.1)
+    x = compat.petsc_vec(solver.solution)
+    for _ in range(repeats):
+        solver._solver.solve(b, x)
+    t4 = time.perf_counter()
+    b.destroy()
+    t5 = time.perf_counter()
     for _ in range(repeats):
         solver.solve(0.1)
-    t4 = time.perf_counter()
+    t6 = time.perf_counter()
     out = {"mode": mode, "n": n, "cells": sub.mesh.topology.index_map(sub.mesh.topology.dim).size_global,
            "dofs": solver.W.dofmap.index_map.size_global * solver.bs,
            "assembly": t1 - t0, "factorisation": t2 - t1,
-           "rhs": (t3 - t2) / repeats, "solve": (t4 - t3) / repeats,
-           "back_substitution": (t4 - t3) / repeats - (t3 - t2) / repeats}
+           "rhs": (t3 - t2) / repeats, "back_substitution": (t4 - t3) / repeats,
+           "solve": (t6 - t5) / repeats}
     solver.destroy()
     return out
 
@@ -412,5 +420,65 @@ def transient_run(path: str | None = None, steps: int = 4, save_at: int = 2, n: 
         q = other.qoi()
         out["restart_deviation"] = max(abs(q[key] - history[-1][key]) for key in q)
         other.destroy()
+    solver.destroy()
+    return out
+
+
+def cylinder_surface(R: float, L: float, h: float, comm=MPI.COMM_WORLD) -> SubmeshData:
+    """3D dura: the lateral surface r = R, 0 <= z <= L (axis x[2]) meshed by
+    gmsh with size h (flat triangles: the circle is a polygon); the edge
+    circle z = L is tagged ``rigid_wall``, z = 0 ``dura_end``."""
+    import gmsh
+    init = not (hasattr(gmsh, "isInitialized") and gmsh.isInitialized())
+    if init:
+        gmsh.initialize()
+    gmsh.option.setNumber("General.Terminal", 0)
+    gmsh.model.add("dura_cylinder")
+    if comm.rank == 0:
+        vol = gmsh.model.occ.addCylinder(0, 0, 0, 0, 0, L, R)
+        gmsh.model.occ.synchronize()
+        lateral = [s[1] for s in gmsh.model.getBoundary([(3, vol)], oriented=False)
+                   if abs(gmsh.model.occ.getCenterOfMass(2, s[1])[2] - L / 2) < 1e-6 * L]
+        gmsh.model.occ.remove([(3, vol)])
+        gmsh.model.occ.synchronize()
+        gmsh.model.addPhysicalGroup(2, lateral, T.FACET["dura"])
+        gmsh.option.setNumber("Mesh.CharacteristicLengthMin", h)
+        gmsh.option.setNumber("Mesh.CharacteristicLengthMax", h)
+        gmsh.model.mesh.generate(2)
+    mesh, _, _ = compat.model_to_mesh(gmsh.model, comm, 0, 3)
+    gmsh.model.remove()
+    if init:
+        gmsh.finalize()
+    mesh.topology.create_connectivity(1, 2)
+    tol = 1e-6 * L
+    top = dolfinx.mesh.locate_entities(mesh, 1, lambda x: np.isclose(x[2], L, atol=tol))
+    bot = dolfinx.mesh.locate_entities(mesh, 1, lambda x: np.isclose(x[2], 0.0, atol=tol))
+    tags = _meshtags(mesh, 1, np.concatenate([top, bot]),
+                     np.concatenate([np.full(len(top), T.FACET["rigid_wall"]),
+                                     np.full(len(bot), T.FACET["dura_end"])]))
+    return SubmeshData(mesh, None, tags)
+
+
+def pressurised_cylinder_3d(h: float = 2e-3, R: float = DURA_RADIUS, L: float = 0.05,
+                            p: float = 100.0, comm=MPI.COMM_WORLD) -> dict:
+    """The held pressurised cylinder in 3D (flat-facet surface mesh) against
+    :func:`cylinder_closed_form`: mid-length mean radial displacement (nodes
+    within h/2 of z = L/2) and the enclosed-volume change."""
+    from subsolvers.dura import DuraSolver
+    sub = cylinder_surface(R, L, h, comm)
+    solver = DuraSolver(sub, "cartesian", P.DEFAULTS, STEADY_DT, pressure=lambda t: p)
+    solver.solve(STEADY_DT)
+    ref = cylinder_closed_form(P.DEFAULTS, R, L, p)
+    x = solver._x_nodes[: solver.n_owned]
+    d = solver.d.x.array.reshape(-1, 3)[: solver.n_owned]
+    radial = np.sum(d * solver._e_rad_nodes[: solver.n_owned], axis=1)
+    mid = np.abs(x[:, 2] - L / 2) < 0.5 * h
+    w_mid = comm.allreduce(float(radial[mid].sum()), op=MPI.SUM) / comm.allreduce(int(mid.sum()), op=MPI.SUM)
+    q = solver.qoi()
+    out = {"h": h, "cells": sub.mesh.topology.index_map(2).size_global, "w_mid": w_mid,
+           "w_mid_exact": ref["w_mid"], "volume_change": q["volume_change"],
+           "volume_change_exact": ref["volume_change"],
+           "w_mid_error": abs(w_mid - ref["w_mid"]) / ref["w_mid"],
+           "volume_error": abs(q["volume_change"] - ref["volume_change"]) / ref["volume_change"]}
     solver.destroy()
     return out
