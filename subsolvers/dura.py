@@ -286,6 +286,16 @@ class DuraSolver(Subsolver):
         A.zeroRowsColumns(self.held_rows + start, diag=1.0)
         self.A = A
 
+    def set_dt(self, dt: float):
+        """Change the time step: A = ξρ/dt M + dt K is recombined from the
+        stored M and K (no form assembly) and refactorised on the next solve."""
+        self.dt = float(dt)
+        self.A.destroy()
+        self._assemble_A()
+        if self._solver is not None:
+            self._solver.destroy()
+            self._solver = None
+
     def _identity(self):
         nloc = self.n_owned * self.bs
         N = self.W.dofmap.index_map.size_global * self.bs

@@ -232,6 +232,25 @@ def test_terms_and_validation():
     s.destroy()
 
 
+def test_set_dt_equals_fresh_solver():
+    """set_dt recombines A from the stored M, K: same step as a solver built with that dt."""
+    sub = V.generator_line(V.DURA_RADIUS, 0.05, 10)
+    init = dict(velocity=lambda x: np.vstack((1e-4 * np.sin(60 * x[1]), 0 * x[1])))
+    a = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, pressure=lambda t: 10.0)
+    a.set_state(**init)
+    a.solve(0.01)
+    a.set_dt(0.002)
+    a.set_state(**init)
+    a.solve(0.002)
+    b = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.002, pressure=lambda t: 10.0)
+    b.set_state(**init)
+    b.solve(0.002)
+    ua, ub = compat.petsc_vec(a.solution), compat.petsc_vec(b.solution)
+    assert (ua - ub).norm() < 1e-12 * ub.norm()
+    a.destroy()
+    b.destroy()
+
+
 # ---------------------------------------------------------------------- MPI
 MPI_SCRIPT = r"""
 import json, sys
