@@ -165,6 +165,21 @@ class Subsolver:
         b.destroy()
         return self.output_values()
 
+    def fields(self) -> list:
+        """The solution's fields as separate functions, for output (VTK keeps
+        P2 exactly); names come from the solution's sub-elements."""
+        W = self.solution.function_space
+        n = W.num_sub_spaces
+        if n == 0 or W.dofmap.index_map_bs > 1:  # scalar or plain vector space
+            return [self.solution]
+        names = getattr(self, "field_names", [f"{self.name}_{i}" for i in range(n)])
+        out = []
+        for i, name in enumerate(names):
+            f = self.solution.sub(i).collapse()
+            f.name = name
+            out.append(f)
+        return out
+
     def output_values(self) -> dict:
         out = {}
         x = compat.petsc_vec(self.solution)

@@ -363,7 +363,7 @@ class DuraSolver(Subsolver):
         self.d.x.array[:] = self.d_n.x.array
 
     # ------------------------------------------------------------- QoIs
-    def qoi(self) -> dict:
+    def quantities(self) -> dict:
         """Quantities of the current displacement d = d_n + dt u:
         max/mean radial displacement [m], enclosed-volume change [m^3]
         (revolution × ∫ d·n_out r ds: volume gained inside the membrane) and

@@ -96,7 +96,7 @@ def test_hoop_strain_sets_compliance():
     sub = V.generator_line(V.DURA_RADIUS, V.DURA_LENGTH, 300)
     s = DuraSolver(sub, "cartesian", P.DEFAULTS, V.STEADY_DT, pressure=lambda t: 100.0)
     s.solve(V.STEADY_DT)
-    w_planar = s.qoi()["max_radial_displacement"]
+    w_planar = s.quantities()["max_radial_displacement"]
     ke = P.epidural_support(P.DEFAULTS)
     assert abs(w_planar - 100.0 / ke) < 1e-2 * 100.0 / ke
     ref = V.cylinder_closed_form(P.DEFAULTS, V.DURA_RADIUS, V.DURA_LENGTH, 100.0)
@@ -188,7 +188,7 @@ def test_reaction_sign_convention(small):
     t = 2.0  # prescribed pressure 50 t = 100 Pa
     s.solve(t)
     u_p = compat.petsc_vec(s.solution).copy()
-    assert s.qoi()["volume_change"] > 0  # positive pressure inflates
+    assert s.quantities()["volume_change"] > 0  # positive pressure inflates
     # same load through the coupling input, prescribed pressure switched off
     loads = s._loads
     s._loads = []
@@ -295,7 +295,7 @@ def test_mpi_two_processes(tmp_path):
     for k in (2, 3):
         s.solve((k + 1) * dt)
         s.advance()
-    q = s.qoi()
+    q = s.quantities()
     for key, val in q.items():
         assert abs(par["transient"]["history"][-1][key] - val) <= 1e-10 * abs(val) + 1e-25
     s.destroy()

@@ -289,7 +289,7 @@ def pressurised_cylinder(n: int = 600, R: float = DURA_RADIUS, L: float = DURA_L
     w_mid = comm.allreduce(float(d[mid, 0].sum()), op=MPI.SUM) / max(comm.allreduce(int(mid.sum()), op=MPI.SUM), 1)
     out = {"n": n, "h": L / n, "w_error": ew / ref["w_inf"], "v_error": ev / vmax,
            "w_mid": w_mid, "w_mid_exact": ref["w_mid"], "w_inf": ref["w_inf"], "ell": ref["ell"],
-           "volume_change_exact": ref["volume_change"], **solver.qoi()}
+           "volume_change_exact": ref["volume_change"], **solver.quantities()}
     out["solver"] = solver
     return out
 
@@ -401,7 +401,7 @@ def transient_run(path: str | None = None, steps: int = 4, save_at: int = 2, n: 
     for k in range(steps):
         solver.solve((k + 1) * dt)
         solver.advance()
-        history.append(solver.qoi())
+        history.append(solver.quantities())
         if path and k + 1 == save_at:
             f = h5py.File(path, "w") if comm.rank == 0 else None
             solver.save_checkpoint(f.require_group("dura") if f else None)
@@ -417,7 +417,7 @@ def transient_run(path: str | None = None, steps: int = 4, save_at: int = 2, n: 
         for k in range(save_at, steps):
             other.solve((k + 1) * dt)
             other.advance()
-        q = other.qoi()
+        q = other.quantities()
         out["restart_deviation"] = max(abs(q[key] - history[-1][key]) for key in q)
         other.destroy()
     solver.destroy()
@@ -474,7 +474,7 @@ def pressurised_cylinder_3d(h: float = 2e-3, R: float = DURA_RADIUS, L: float = 
     radial = np.sum(d * solver._e_rad_nodes[: solver.n_owned], axis=1)
     mid = np.abs(x[:, 2] - L / 2) < 0.5 * h
     w_mid = comm.allreduce(float(radial[mid].sum()), op=MPI.SUM) / comm.allreduce(int(mid.sum()), op=MPI.SUM)
-    q = solver.qoi()
+    q = solver.quantities()
     out = {"h": h, "cells": sub.mesh.topology.index_map(2).size_global, "w_mid": w_mid,
            "w_mid_exact": ref["w_mid"], "volume_change": q["volume_change"],
            "volume_change_exact": ref["volume_change"],
