@@ -102,6 +102,30 @@ def geometry_dofmap(mesh) -> np.ndarray:
     return dm.array.reshape(-1, dm.links(0).size)
 
 
+def colliding_cells(mesh, points) -> np.ndarray:
+    """For each point (N x 3 array) the first *owned* local cell containing
+    it, or -1 (0.5: BoundingBoxTree/compute_collisions; 0.9: bb_tree/
+    compute_collisions_points)."""
+    import dolfinx.geometry as G
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    tdim = mesh.topology.dim
+    nloc = mesh.topology.index_map(tdim).size_local
+    if LEGACY:
+        tree = G.BoundingBoxTree(mesh, tdim)
+        cand = G.compute_collisions(tree, points)
+    else:
+        tree = G.bb_tree(mesh, tdim)
+        cand = G.compute_collisions_points(tree, points)
+    coll = G.compute_colliding_cells(mesh, cand, points)
+    out = np.full(points.shape[0], -1, dtype=np.int32)
+    for i in range(points.shape[0]):
+        links = coll.links(i)
+        links = links[links < nloc]
+        if links.size:
+            out[i] = links[0]
+    return out
+
+
 def meshtags_comm(tags):
     """The MPI communicator of a MeshTags (0.5: tags.mesh; 0.9: tags.topology)."""
     if LEGACY:

@@ -139,7 +139,9 @@ class PoroelasticSolver(Subsolver):
         applied load added to sigma^p n^p;
         ``fluid_source``: [(amplitude(t), ufl scalar)] [1/s], added to g;
         ``boundary_inflow``: [(facet name, amplitude(t), ufl scalar)] [m/s],
-        prescribed inflow K grad p . n^p (added to the Sigma flux there).
+        prescribed inflow K grad p . n^p (added to the Sigma flux there);
+        ``level_positions``: {level: x[1] height [m]} of the spinal levels
+        for the cord-displacement QoIs (see :meth:`quantities`).
         The ufl expressions may use ``ufl.SpatialCoordinate(submesh.mesh)``;
         each is assembled once, rhs(t) only scales it.
     petsc_options : extra options for :class:`DirectSolver`.
@@ -460,6 +462,65 @@ class PoroelasticSolver(Subsolver):
                 num = d[1] * r * one * ds(tag) + ufl.avg(d[1] * r * one) * dS(tag)
                 den = r * one * ds(tag) + ufl.avg(r * one) * dS(tag)
                 self._levels[level] = (dolfinx.fem.form(num), dolfinx.fem.form(den))
+        # cross-sections of the tissue given by height (the CNS geometry tags
+        # its level cross-sections in the SAS only): sampled means
+        positions = dict(self.submesh.extra.get("level_positions", {}) or {})
+        positions.update(self.terms.get("level_positions", {}) or {})
+        samples = {lv: self._section_samples(float(y)) for lv, y in positions.items()
+                   if lv not in self._levels}
+        self._samples = {lv: v for lv, v in samples.items() if v is not None}
+        self._d_work = dolfinx.fem.Function(self.V_d)
+
+    def _section_samples(self, y: float):
+        """Sample points of the tissue cross-section x[1] = y with quadrature
+        weights (midpoint rule; r-weighted in axisymmetric mode): returns
+        (points, owned cells, weights) of the points this rank evaluates.
+        The extent is found by a coarse pass along x[0] >= 0 (the axis /
+        symmetry line of the CNS geometries), then 64 (3D: 32 x 32) points.
+        None if the plane misses the tissue."""
+        X = self.mesh.geometry.x
+        gdim = self.mesh.geometry.dim
+        xmax = self.comm.allreduce(float(X[:, 0].max()) if X.shape[0] else -math.inf, op=MPI.MAX)
+        xmin = self.comm.allreduce(float(X[:, 0].min()) if X.shape[0] else math.inf, op=MPI.MIN)
+        lo = xmin if (gdim == 2 and not self.c.axisymmetric) else max(xmin, 0.0)
+
+        def probe(pts):
+            cells = compat.colliding_cells(self.mesh, pts)
+            hit = np.zeros(len(cells), dtype=np.int32)
+            self.comm.Allreduce((cells >= 0).astype(np.int32), hit, op=MPI.MAX)
+            return cells, hit > 0
+
+        n0 = 512
+        xs = lo + (np.arange(n0) + 0.5) * (xmax - lo) / n0
+        pts = np.zeros((n0, 3))
+        pts[:, 0], pts[:, 1] = xs, y
+        _, hit = probe(pts)
+        if not hit.any():
+            return None      # e.g. L3 lies below the truncated cord: no QoI
+        step = (xmax - lo) / n0
+        a = max(float(xs[hit].min()) - step, lo)
+        b = min(float(xs[hit].max()) + step, xmax)
+        if gdim == 3:
+            R = b
+            m = 32
+            g = -R + (np.arange(m) + 0.5) * 2 * R / m
+            gx, gz = np.meshgrid(g, g, indexing="ij")
+            pts = np.zeros((m * m, 3))
+            pts[:, 0], pts[:, 1], pts[:, 2] = gx.ravel(), y, gz.ravel()
+            w = np.full(m * m, (2 * R / m) ** 2)
+        else:
+            m = 64
+            xs = a + (np.arange(m) + 0.5) * (b - a) / m
+            pts = np.zeros((m, 3))
+            pts[:, 0], pts[:, 1] = xs, y
+            w = np.full(m, (b - a) / m) * (xs if self.c.axisymmetric else 1.0)
+        cells = compat.colliding_cells(self.mesh, pts)
+        mine = cells >= 0
+        # a point on a facet shared by two ranks is counted by the lower rank
+        claims = self.comm.allgather(mine)
+        for rank in range(self.comm.rank):
+            mine &= ~claims[rank]
+        return pts[mine], cells[mine], w[mine]
 
     def _scalar(self, form):
         return self.comm.allreduce(dolfinx.fem.assemble_scalar(form), op=MPI.SUM)
@@ -469,7 +530,11 @@ class PoroelasticSolver(Subsolver):
         pressure over the parenchyma), ``mean_pressure_<region>`` [Pa]
         (absolute), ``tissue_volume_change`` = int div d [m^3],
         ``max_displacement`` [m], ``displacement_<level>`` mean caudocranial
-        (+x[1]) displacement over the level's cross-section [m]."""
+        (+x[1]) displacement over the level's cross-section [m] (r-weighted in
+        axisymmetric mode): exact integrals over ``level_<L>`` facets of this
+        mesh if tagged, else sampled (64 points; 32 x 32 in 3D) on the plane
+        x[1] = y_L for the heights in ``terms["level_positions"]`` or
+        ``submesh.extra["level_positions"]`` ({level: y_L [m]})."""
         p0 = self.params["rest_pressure"]
         q = {}
         for key, (num, den) in self._qforms.items():
@@ -483,6 +548,13 @@ class PoroelasticSolver(Subsolver):
         q["max_displacement"] = self.comm.allreduce(local, op=MPI.MAX)
         for level, (num, den) in self._levels.items():
             q[f"displacement_{level}"] = self._scalar(num) / self._scalar(den)
+        if self._samples:
+            self._d_work.x.array[:] = self.solution.x.array[self.map_d]
+            for level, (pts, cells, w) in self._samples.items():
+                vals = self._d_work.eval(pts, cells)[:, 1] if len(cells) else np.zeros(0)
+                num = self.comm.allreduce(float(np.dot(w, vals)), op=MPI.SUM)
+                den = self.comm.allreduce(float(w.sum()), op=MPI.SUM)
+                q[f"displacement_{level}"] = num / den
         return q
 
     # --------------------------------------------------------- checkpoint

@@ -278,7 +278,10 @@ def test_quantities(mode):
     sub = V.tagged_box(mode, 4, facets=fac,
                        cells=lambda x: np.where(x[1] < 0.5, "parenchyma", "brain_stem"),
                        interior={"level_C2": lambda x: np.abs(x[1] - 0.75) < tol})
-    s = PoroelasticSolver(sub, mode, DEFAULTS, 0.01, terms={"clamped": ["porous_outer"]})
+    # C2 from its tagged facets; C5 / T1 sampled at given heights (T1 misses)
+    s = PoroelasticSolver(sub, mode, DEFAULTS, 0.01, terms={
+        "clamped": ["porous_outer"], "level_positions": {"C5": 0.3, "T1": 1.5}})
+    assert "T1" not in s._samples
     q = s.quantities()
     assert q["icp"] == pytest.approx(600.0) and q["mean_pressure_brain_stem"] == pytest.approx(600.0)
     # d = (a r, b), p = 10 + 20 y: known means and volume change
@@ -298,6 +301,14 @@ def test_quantities(mode):
     assert q["icp"] == pytest.approx(600 + 10 + 20 * 0.25, rel=1e-12)
     assert q["mean_pressure_brain_stem"] == pytest.approx(600 + 10 + 20 * 0.75, rel=1e-12)
     assert q["displacement_C2"] == pytest.approx(b, rel=1e-12)
+    assert q["displacement_C5"] == pytest.approx(b, rel=1e-12) and "displacement_T1" not in q
+    # the section mean is r-weighted: d_y = x[0] has mean 2/3 (axisymmetric)
+    # or 1/2 (cartesian) over the unit section; midpoint rule, 64 points:
+    # relative error < 1e-4
+    d.interpolate(lambda x: np.vstack([0 * x[0], x[0]]))
+    s.solution.x.array[s.map_d] = d.x.array
+    mean = s.quantities()["displacement_C5"]
+    assert mean == pytest.approx(2 / 3 if mode == "axisymmetric" else 0.5, rel=1e-4)
     assert q["max_displacement"] == pytest.approx(math.hypot(a, b), rel=1e-12)
 
 
@@ -346,7 +357,9 @@ def test_mpi_two_processes(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     line = [ln for ln in res.stdout.splitlines() if ln.startswith("QOI ")][0]
     par = json.loads(line[4:])
+    assert par.pop("checkpoint_roundtrip_max_diff") == 0.0   # 2-process save + load
     ser = V.qoi_run("cartesian")
+    assert {"displacement_C2", "displacement_C3"} <= set(ser)
     assert set(par) == set(ser)
     for k, v in ser.items():
         assert par[k] == pytest.approx(v, rel=1e-9, abs=1e-300), k

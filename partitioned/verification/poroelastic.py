@@ -381,7 +381,8 @@ def qoi_run(mode: str = "cartesian", n: int = 6, steps: int = 3, dt: float = 0.0
     from partitioned.parameters import DEFAULTS
     sub = mms_mesh(mode, n, comm)
     solver = PoroelasticSolver(sub, mode, DEFAULTS, dt,
-                               terms={"clamped": ["porous_outer"]})
+                               terms={"clamped": ["porous_outer"],
+                                      "level_positions": {"C2": 0.3, "C3": 0.55}})
     uf = dolfinx.fem.Function(solver.V_d)
     x = ufl.SpatialCoordinate(sub.mesh)
     uf.interpolate(compat.expression(ufl.as_vector((1e-4 * x[1], -2e-4 * x[0])), solver.V_d))
@@ -399,6 +400,14 @@ def qoi_run(mode: str = "cartesian", n: int = 6, steps: int = 3, dt: float = 0.0
         solver.save_checkpoint(f.require_group("poroelastic") if f else None)
         if f:
             f.close()
+        # round trip on this communicator: a fresh solver reads it back
+        again = PoroelasticSolver(sub, mode, DEFAULTS, dt, terms={"clamped": ["porous_outer"]})
+        f = h5py.File(checkpoint, "r") if comm.rank == 0 else None
+        again.load_checkpoint(f["poroelastic"] if f else None)
+        if f:
+            f.close()
+        diff = float(np.abs(again.previous.x.array - solver.previous.x.array).max())
+        q["checkpoint_roundtrip_max_diff"] = comm.allreduce(diff, op=MPI.MAX)
     return q
 
 
