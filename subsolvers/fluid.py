@@ -283,7 +283,7 @@ class FluidSolver(Subsolver):
         self.M = None
         if rho != 0.0:
             self.M = assemble_matrix(m_form)  # rhs operator rho/dt (u_n, v): full columns
-            zero_rows(self.M, self._rows_all)
+            zero_rows(self.M, self._rows_other)  # Gamma^d rows stay: b_full needs them
 
         # ----------------------------------------------- rhs vectors b(t)
         self._traction_vecs = {}
@@ -482,7 +482,7 @@ class FluidSolver(Subsolver):
         wall = ft.indices[ft.values == T.FACET["rigid_wall"]].astype(np.int32)
         f2c = mesh.topology.connectivity(fdim, tdim)
         if wall.size:
-            g = dolfinx.mesh.entities_to_geometry(mesh, fdim, wall, False)
+            g = _vertex_nodes(mesh)[_entity_vertices(mesh, fdim, wall)]
             pts = X[g]
             cen = pts.mean(axis=1)
             if gdim == 2:
@@ -659,3 +659,26 @@ def _touches_axis(mesh) -> bool:
     x0 = mesh.geometry.x[:, 0]
     loc = float(x0.min()) if x0.size else np.inf
     return mesh.comm.allreduce(loc, op=MPI.MIN) < 1e-12 * max(1.0, float(np.abs(mesh.geometry.x).max(initial=1.0)))
+
+
+def _entity_vertices(mesh, dim, entities):
+    """(n, k) vertex indices of entities of dimension dim (simplices)."""
+    mesh.topology.create_connectivity(dim, 0)
+    conn = mesh.topology.connectivity(dim, 0)
+    return np.array([conn.links(e) for e in entities], dtype=np.int32).reshape(len(entities), dim + 1)
+
+
+def _vertex_nodes(mesh):
+    """Vertex index -> geometry node index (rows of mesh.geometry.x), via the
+    cells (the first tdim+1 geometry nodes of a simplex are its vertices in
+    topology order)."""
+    tdim = mesh.topology.dim
+    mesh.topology.create_connectivity(tdim, 0)
+    c2v = mesh.topology.connectivity(tdim, 0)
+    nv = tdim + 1
+    cells_v = c2v.array.reshape(-1, nv)
+    gdm = compat.geometry_dofmap(mesh)[:, :nv]
+    out = np.empty(mesh.topology.index_map(0).size_local + mesh.topology.index_map(0).num_ghosts,
+                   dtype=np.int64)
+    out[cells_v.ravel()] = gdm.ravel()
+    return out

@@ -326,3 +326,86 @@ def timing(mode: str = "axisymmetric", n: int = 64, comm=MPI.COMM_WORLD) -> dict
     t_solve = time.perf_counter() - t0
     return {"mode": mode, "n": n, "dofs": s.A.getSize()[0], "mesh_s": t_mesh,
             "assembly_s": t_asm, "factorisation_s": t_fact, "solve_s": t_solve}
+
+
+# ------------------------------------------------- coupling-block test scene
+COUPLING_PARAMS = {"fluid_density": 1.0, "fluid_viscosity": 1.0e-3, "permeability": 1.0e-2,
+                   "trabecula_radius": 0.3, "injection_volume": 0.1, "injection_duration": 10.0,
+                   "injection_start": 0.0}
+
+
+def coupling_box(comm=MPI.COMM_WORLD, mode: str = "cartesian", n: int = 8):
+    """Unit square (shifted to 0.5 < r < 1.5 in axisymmetric mode, so no axis)
+    with every coupling of the fluid: Gamma^d on the left, Sigma^s on the
+    right, Gamma^r at the bottom, an open cranial top; injection cells
+    (y < 0.25), absorption cells (y > 0.75, part of the cranial SAS: the
+    trabecular resistance is on there), a cross-section at y = 0.5."""
+    x0 = 0.5 if mode == "axisymmetric" else 0.0
+
+    def cells(mid):
+        return np.where(mid[:, 1] < 0.25, T.CELL["injection"],
+                        np.where(mid[:, 1] > 0.75, T.CELL["absorption"], T.CELL["spinal_sas"]))
+    return rectangle(comm, [x0, 0.0], [x0 + 1.0, 1.0], [n, n],
+                     {"x0": "dura", "x1": "sigma_spinal", "y0": "rigid_wall", "y1": "open_cranial"},
+                     cells=cells, sections={"level_C2": (1, 0.5), "foramen_magnum": (1, 0.75)})
+
+
+def coupling_solver(comm=MPI.COMM_WORLD, mode: str = "cartesian", n: int = 8, dt: float = 0.1):
+    from subsolvers.fluid import FluidSolver
+    return FluidSolver(coupling_box(comm, mode, n), mode, COUPLING_PARAMS, dt,
+                       terms={"traction": {"open_cranial": lambda t: -0.5 * math.sin(2 * t)}})
+
+
+def coupling_inputs(solver, t: float = 0.0):
+    """Smooth, partition-independent data for every input of the coupling box."""
+    def fn(space, f):
+        g = dolfinx.fem.Function(space)
+        g.interpolate(f)
+        return compat.petsc_vec(g)
+    s = 1.0 + t
+    return {"dura_velocity": fn(solver.V_aux, lambda x: np.vstack(
+                [0.01 * s * np.sin(np.pi * x[1]), 0.02 * s * x[1] * (1 - x[1])])),
+            "porous_pressure": fn(solver.Q_aux, lambda x: 0.3 * s * (x[0] + x[1] ** 2)),
+            "porous_velocity": fn(solver.V_aux, lambda x: np.vstack(
+                [0.0 * x[0], 0.005 * s * np.cos(np.pi * x[1])])),
+            "absorption_rate": 0.004 * s}
+
+
+def mpi_case(mode: str = "cartesian", steps: int = 3, checkpoint: str | None = None) -> dict:
+    """QoIs after a few coupled-input steps of the coupling box (and, with
+    ``checkpoint`` = an h5 file written by a serial run, after restarting
+    from it): the same numbers in serial and in parallel."""
+    import h5py
+    solver = coupling_solver(MPI.COMM_WORLD, mode)
+    start = 0
+    if checkpoint is not None:
+        with h5py.File(checkpoint, "r") as f:
+            solver.load_checkpoint(f["state"])
+            start = int(f["state"].attrs["step"])
+    out = {}
+    for k in range(start + 1, start + steps + 1):
+        t = k * solver.dt
+        z = solver.solve(t, coupling_inputs(solver, t))
+        solver.advance()
+        out = dict(solver.quantities())
+        out["absorption_pressure"] = float(z["absorption_pressure"])
+        out["dura_reaction_norm"] = z["dura_reaction"].norm()
+        out["fluid_velocity_norm"] = z["fluid_velocity"].norm()
+        out["solution_norm"] = compat.petsc_vec(solver.solution).norm()
+    b = brinkman_channel(nx=16)
+    out["brinkman_Q"] = b["Q_h"]
+    return out
+
+
+def write_checkpoint(path: str, mode: str = "cartesian", steps: int = 2):
+    """Serial helper: run ``steps`` steps of the coupling box, checkpoint."""
+    import h5py
+    solver = coupling_solver(MPI.COMM_SELF, mode)
+    for k in range(1, steps + 1):
+        t = k * solver.dt
+        solver.solve(t, coupling_inputs(solver, t))
+        solver.advance()
+    with h5py.File(path, "w") as f:
+        g = f.create_group("state")
+        solver.save_checkpoint(g)
+        g.attrs["step"] = steps
