@@ -57,6 +57,17 @@ def test_mms_coupled_rates(coupled_study):
     assert fine["d_H1"] < 3e-3 and fine["p_L2"] < 1e-4 * 3, fine
 
 
+def test_mms_3d():
+    """3D cube (BJS with the 3D tangent projector, the three Winkler kinds,
+    Darcy flux): n = 2, 4, 8 only (P2 in 3D, 16k dofs at n = 8), so only the
+    finest rate is asserted, band 0.25 (measured: d_H1 1.95, p 1.87, phi
+    1.96, d_L2 1.93, limited to 2 as in 2D)."""
+    rows = V.convergence_study("3d", levels=3, n0=2)
+    fine = rows[-1]
+    for key in ("d_H1", "p_L2", "phi_L2", "d_L2"):
+        assert fine[f"rate_{key}"] >= 1.75, fine
+
+
 @pytest.mark.parametrize("mode", MODES)
 def test_mms_displacement_only(mode):
     """alpha = 0 and no Sigma: d/phi are P2/P1 mixed elasticity, d_L2 rate 3

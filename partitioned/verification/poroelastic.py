@@ -97,6 +97,19 @@ def mms_mesh(mode: str, n: int, comm=MPI.COMM_WORLD, coupled: bool = True):
     y = 1/2, spinal cord above (same modulus in the MMS). ``coupled=False``:
     the Sigma sides become plain loaded boundaries (open_cranial)."""
     tol = 1e-10
+    if mode == "3d":
+        # unit cube, base z = 0 clamped, top sigma_cranial, x = 1
+        # sigma_brain_stem, x = 0 sigma_spinal, y = 0, 1 sigma_ventricles
+        facets = {"porous_outer": lambda x: np.abs(x[2]) < tol}
+        if coupled:
+            facets.update({"sigma_cranial": lambda x: np.abs(x[2] - 1) < tol,
+                           "sigma_brain_stem": lambda x: np.abs(x[0] - 1) < tol,
+                           "sigma_spinal": lambda x: np.abs(x[0]) < tol,
+                           "sigma_ventricles": lambda x: np.full(x.shape[1], True)})
+        else:
+            facets["open_cranial"] = lambda x: np.full(x.shape[1], True)
+        return tagged_box("cartesian", n, comm=comm, facets=facets, gdim=3,
+                          cells=lambda x: np.where(x[2] < 0.5, "parenchyma", "spinal_cord"))
     left = "axis_porous" if mode == "axisymmetric" else "sigma_ventricles"
     facets = {"porous_outer": lambda x: np.abs(x[1]) < tol}
     if mode == "axisymmetric":
@@ -143,6 +156,10 @@ class Manufactured:
             / math.sqrt(params["permeability"])
         self.kc = params["trabecular_stiffness"]
         self.ks = params["spinal_microstructure_stiffness"]
+        self.n = ufl.FacetNormal(mesh)
+        if mesh.geometry.dim == 3:
+            self._init_3d(x, lam, mu)
+            return
         dr = lambda f: ufl.grad(f)[0]  # noqa: E731
         dz = lambda f: ufl.grad(f)[1]  # noqa: E731
         if self.axi:
@@ -178,10 +195,27 @@ class Manufactured:
         self.F = -divs                                   # body force per unit t
         self.s0 = self.storage * P + self.alpha * divU   # c dP + alpha div dU (t-free)
         self.s1 = -self.K * lapP                          # Darcy part, per unit t
-        n = ufl.FacetNormal(mesh)
-        self.n = n
+        n = self.n
         self.sigma_n = ufl.as_vector((srr * n[0] + srz * n[1], srz * n[0] + szz * n[1]))
         self.gradP_n = ufl.dot(ufl.grad(P), n)
+
+    def _init_3d(self, x, lam, mu):
+        """3D cartesian fields (base z = 0 clamped: U ~ z^2)."""
+        X, Y, Z = x[0], x[1], x[2]
+        U = ufl.as_vector((Z ** 2 * ufl.sin(X + 0.5 * Y), Z ** 2 * ufl.cos(0.7 * X - Y),
+                           0.5 * Z ** 2 * ufl.sin(X) * ufl.cos(Y)))
+        P = ufl.cos(X) * ufl.sin(0.9 * Y + 0.5) * ufl.cos(0.6 * Z) + 0.3
+        self.U, self.P = U, P
+        self.Uf = ufl.as_vector((ufl.cos(Z + X), ufl.sin(1.0 + Y), Z * X))
+        divU = ufl.div(U)
+        self.divU = divU
+        self.Phi = self.alpha * P - lam * divU
+        sig = -self.Phi * ufl.Identity(3) + 2 * mu * ufl.sym(ufl.grad(U))
+        self.F = -ufl.div(sig)
+        self.s0 = self.storage * P + self.alpha * divU
+        self.s1 = -self.K * ufl.div(ufl.grad(P))
+        self.sigma_n = ufl.dot(sig, self.n)
+        self.gradP_n = ufl.dot(ufl.grad(P), self.n)
 
     def winkler(self, name, v):
         n = self.n
@@ -191,7 +225,7 @@ class Manufactured:
             return self.kc * ufl.dot(v, n) * n
         if name == "sigma_spinal":
             return self.ks * ufl.dot(v, n) * n
-        return ufl.as_vector((0.0, 0.0))
+        return 0.0 * v
 
     def terms(self, present) -> dict:
         """Solver ``terms`` with the manufactured sources (affine in t) on the
@@ -245,6 +279,7 @@ def mms_run(mode: str, n: int, nu: float = 0.3, storage: float = 0.5, steps: int
     params = mms_parameters(nu, storage)
     if not coupled:
         params["biot_coefficient"] = 0.0
+    mode = "cartesian" if mode == "3d" else mode
     ex = Manufactured(sub.mesh, mode, params)
     from subsolvers.base import tag_present
     present = {s for s in T.FACET if tag_present(sub.facet_tags, T.FACET[s])}
