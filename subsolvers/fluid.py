@@ -197,7 +197,9 @@ class FluidSolver(Subsolver):
         self._map_u = np.asarray(self._map_u, dtype=np.int32)
         self._map_p = np.asarray(self._map_p, dtype=np.int32)
         self.solution = dolfinx.fem.Function(W, name="fluid")
-        self.x_n = compat.petsc_vec(dolfinx.fem.Function(W)).copy()  # previous step (u_n, p_n)
+        # previous step (u_n, p_n); an own copy (a Function's Vec dies with it in 0.9)
+        self._state_fn = dolfinx.fem.Function(W)
+        self.x_n = compat.petsc_vec(self._state_fn).copy()
         self.x_n.zeroEntries()
         self._n_owned = W.dofmap.index_map.size_local * W.dofmap.index_map_bs
 

@@ -361,7 +361,7 @@ def coupling_inputs(solver, t: float = 0.0):
     def fn(space, f):
         g = dolfinx.fem.Function(space)
         g.interpolate(f)
-        return compat.petsc_vec(g)
+        return compat.petsc_vec(g).copy()  # own memory: g's Vec dies with g (0.9)
     s = 1.0 + t
     return {"dura_velocity": fn(solver.V_aux, lambda x: np.vstack(
                 [0.01 * s * np.sin(np.pi * x[1]), 0.02 * s * x[1] * (1 - x[1])])),
