@@ -229,9 +229,12 @@ class PoroelasticSolver(Subsolver):
         nu = prm["tissue_poisson_ratio"]
         for region, key in REGION_MODULUS.items():
             cells = ct.indices[ct.values == T.CELL[region]]
+            # DG0 dofs are renumbered: map each cell to its dof
+            dofs = np.array([DG0.dofmap.cell_dofs(int(cell))[0] for cell in cells],
+                            dtype=np.int32)
             l_, m_ = lame_tissue(prm[key], nu)
-            lam.x.array[cells] = l_
-            mu.x.array[cells] = m_
+            lam.x.array[dofs] = l_
+            mu.x.array[dofs] = m_
         lam.x.scatter_forward()
         mu.x.scatter_forward()
         self.lam, self.mu = lam, mu

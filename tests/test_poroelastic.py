@@ -323,6 +323,23 @@ def test_quantities(mode):
     assert q["max_displacement"] == pytest.approx(math.hypot(a, b), rel=1e-12)
 
 
+def test_region_moduli():
+    """E^p per region (Table 1: 1500 Pa parenchyma, 3000 Pa stem and cord):
+    the mean of mu^p and lambda^p over each region's cells is that region's."""
+    sub = V.tagged_box("cartesian", 6, cells=lambda x: np.where(
+        x[1] < 0.3, "parenchyma", np.where(x[0] < 0.5, "brain_stem", "spinal_cord")))
+    prm = dict(DEFAULTS, spinal_cord_youngs_modulus=4500.0)
+    s = PoroelasticSolver(sub, "cartesian", prm, 0.01)
+    nu = prm["tissue_poisson_ratio"]
+    dx = ufl.Measure("dx", domain=sub.mesh, subdomain_data=sub.cell_tags)
+    for region, E in (("parenchyma", 1500.0), ("brain_stem", 3000.0), ("spinal_cord", 4500.0)):
+        tag = T.CELL[region]
+        vol = dolfinx.fem.assemble_scalar(dolfinx.fem.form(s._one * dx(tag)))
+        for f, ref in ((s.mu, E / (2 * (1 + nu))), (s.lam, E * nu / ((1 + nu) * (1 - 2 * nu)))):
+            mean = dolfinx.fem.assemble_scalar(dolfinx.fem.form(f * dx(tag))) / vol
+            assert mean == pytest.approx(ref, rel=1e-12), region
+
+
 def test_blood_inflow_default():
     """The lead's driver is the default: Q(0.164 s) = 8.414 mL/s (seed)."""
     sub = V.mms_mesh("cartesian", 2)
