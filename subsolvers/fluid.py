@@ -106,8 +106,9 @@ class FluidSolver(Subsolver):
           axial direction vanish on the open ends (fully developed inflow/
           outflow; needed for exact Poiseuille/Womersley with the symmetric
           gradient, whose natural condition also sets the shear traction);
-        * ``axial_direction`` [1 in 2D/axisymmetric, 2 in 3D]: index of the
-          caudocranial coordinate (flow rates are positive along +x[axial]);
+        * ``axial_direction`` [1]: index of the caudocranial coordinate
+          (flow rates are positive along +x[axial]; set 2 for a 3D geometry
+          built with z up);
         * ``pin_pressure`` [False]: pin p = 0 at one deterministic P1 dof
           (the lexicographically smallest vertex) when nothing else fixes
           the pressure level; without it such a scene raises ValueError;
@@ -155,7 +156,7 @@ class FluidSolver(Subsolver):
             "pin_pressure": bool(terms.get("pin_pressure", False)),
         }
         self.traction_functions: dict[str, Callable[[float], float]] = dict(terms.get("traction", {}))
-        self.axial = int(terms.get("axial_direction", 2 if (gdim == 3 and not c.axisymmetric) else 1))
+        self.axial = int(terms.get("axial_direction", 1))
         verification = terms.get("verification_forcing")
         known = {"trabecular_resistance", "injection", "absorption", "sigma", "dura",
                  "open_parallel_flow", "pin_pressure", "traction", "axial_direction",
