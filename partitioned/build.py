@@ -41,6 +41,9 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
     if phys["poroelastic"]:
         from subsolvers.poroelastic import PoroelasticSolver
         sub = extract_submesh(bundle, ["porous"])
+        if bundle.generator == "cns":  # cord displacement at the spinal levels
+            from partitioned.geometry.generators import CNSProfile
+            sub.extra["level_positions"] = CNSProfile(bundle.dimensions).level_z
         present = {n for n in T.FACET if tag_present(bundle.facet_tags, T.FACET[n])}
         clamped = [n for n in ("cord_cranial_end", "porous_outer") if n in present]
         terms = {"blood_inflow": phys["blood_inflow"], "winkler_supports": phys["winkler_supports"],

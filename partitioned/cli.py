@@ -53,8 +53,9 @@ def cmd_run(args) -> int:
     cfg, scene = _load(args)
     print(scene.describe())
     outdir = Path(cfg["output"]["directory"])
-    _mesh(cfg, outdir / "mesh")
-    return 0
+    bundle = _mesh(cfg, outdir / "mesh")
+    from partitioned import timeloop
+    return timeloop.run(cfg, scene, bundle)
 
 
 def cmd_compare(args) -> int:

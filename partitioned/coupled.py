@@ -175,10 +175,10 @@ class MonolithicSolver:
                     M = M + self._valve_block()
                 row.append(M)
             rows.append(row)
-        nest = PETSc.Mat().createNest(rows, comm=self.problem.comm)
-        A = nest.convert("aij")
-        nest.destroy()
-        return A
+        if len(rows) == 1:
+            return rows[0][0]
+        # (destroying the nest after convert crashes petsc4py 3.18: leave it to GC)
+        return PETSc.Mat().createNest(rows, comm=self.problem.comm).convert("aij")
 
     def _valve_block(self):
         """beta * (column B_Q) (row O_p): the open valve's rank-one coupling."""

@@ -341,10 +341,13 @@ class DuraSolver(Subsolver):
         return out
 
     def _update_displacement(self):
+        """d = d_n + dt u of the current velocity (quantities() report d)."""
         self.d.x.array[:] = self.d_n.x.array + self.dt * self.solution.x.array
 
     def advance(self):
-        # self.d was set by the last solve: d_n + dt u
+        # from the accepted velocity, however it was solved (alone or in the
+        # monolithic system, which sets the solution without calling solve)
+        self._update_displacement()
         self.d_n.x.array[:] = self.d.x.array
         self.u_n.x.array[:] = self.solution.x.array
 

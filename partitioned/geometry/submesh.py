@@ -1,7 +1,7 @@
 """Cell submeshes of regions and the dura surface submesh, with their tags."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import combinations
 
 import numpy as np
@@ -23,6 +23,7 @@ class SubmeshBundle:
     generator: str = ""
     dimensions: dict = None
     refinement: int = 0
+    extra: dict = field(default_factory=dict)   # e.g. level_positions for the subsolvers
 
 
 def _meshtags(mesh, dim, idx, vals):
