@@ -81,7 +81,8 @@ class Convergence:
     ``couplers``) and accepts the last iterate.
 
     Divergence: a field's residual norm beyond ``divergence_factor`` × its
-    first residual norm of the step raises :class:`CouplingDiverged`.
+    first residual norm of the step (or × its absolute tolerance, if larger)
+    raises :class:`CouplingDiverged`.
     """
 
     def __init__(self, relative=1e-6, absolute=0.0, min_iterations=1, max_iterations=50,
@@ -134,7 +135,9 @@ class Convergence:
         for f, r in r_norms.items():
             if not math.isfinite(r):
                 return f
-            base = first_norms[f]
+            # the absolute floor keeps a field that starts at round-off (e.g.
+            # a Darcy velocity of 1e-18 m/s) from tripping the bound on noise
+            base = max(first_norms[f], self._abs[f])
             if base > 0 and r > self.divergence_factor * base:
                 return f
         return None

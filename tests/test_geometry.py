@@ -169,10 +169,10 @@ def test_spinal_canal(cache, mode, ends):
     b = build_mesh("spinal_canal", mode, refinement=-1, options={"ends": ends}, cache_dir=cache)
     r = mesh_report(b)
     d = default_dimensions("spinal_canal")
-    L, rc, rd = d["length"], d["cord_radius"], d["dura_radius"]
+    L, rc, rd, gap = d["length"], d["cord_radius"], d["dura_radius"], d["cord_gap"]
     tol = 1e-3 if mode == "axisymmetric" else 0.05
-    assert rel(r["cells"]["spinal_cord"]["volume"], np.pi * rc ** 2 * L) < tol
-    assert rel(r["cells"]["spinal_sas"]["volume"], np.pi * (rd ** 2 - rc ** 2) * L) < tol
+    assert rel(r["cells"]["spinal_cord"]["volume"], np.pi * rc ** 2 * (L - gap)) < tol
+    assert rel(r["cells"]["spinal_sas"]["volume"], np.pi * (rd ** 2 * L - rc ** 2 * (L - gap))) < tol
     caps = ("rigid_wall", "dura_end") if ends == "closed" else ("open_cranial", "open_caudal")
     for name in ("dura", "sigma_spinal", "sigma_truncation", "cord_cranial_end") + caps:
         assert r["facets"][name]["measure"] > 0, name

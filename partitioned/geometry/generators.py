@@ -25,7 +25,7 @@ import numpy as np
 from .. import tags
 
 # Bump when a generator changes its output: part of the cache key.
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
 
 LEVELS = tuple(lv for lv in tags.SPINAL_LEVELS)  # cross-sections (L2 = injection)
 
@@ -56,6 +56,7 @@ DEFAULTS = {
     },
     "spinal_canal": {
         "length": 0.1, "cord_radius": 0.005, "dura_radius": 0.008,
+        "cord_gap": 0.01,                  # SAS below the cord's truncation (Sigma^t faces CSF)
         "h": 0.001,
     },
     "box": {
@@ -337,36 +338,44 @@ def _line(occ, a, b):
 
 # ============================================================ spinal canal
 class CanalProfile:
-    """A straight spinal segment z in [0, L]: cord r < r_c, SAS annulus, dura."""
+    """A straight spinal segment z in [0, L]: cord r < r_c for z > cord_gap
+    (cut at the top: cord_cranial_end; truncated above the caudal cap, so
+    that Sigma^t faces CSF as in the seed), SAS, dura."""
 
     def __init__(self, d, opts):
         self.d, self.ends = d, opts["ends"]
         if not 0 < d["cord_radius"] < d["dura_radius"]:
             raise ValueError("need 0 < cord_radius < dura_radius")
+        if not 0 < d["cord_gap"] < d["length"]:
+            raise ValueError("need 0 < cord_gap < length")
 
     def build(self, occ):
         d = self.d
-        occ.fragment([(2, occ.addRectangle(0, 0, 0, d["cord_radius"], d["length"]))],
+        occ.fragment([(2, occ.addRectangle(0, d["cord_gap"], 0, d["cord_radius"],
+                                           d["length"] - d["cord_gap"]))],
                      [(2, occ.addRectangle(0, 0, 0, d["dura_radius"], d["length"]))])
         occ.synchronize()
 
     def classify_cells(self, r, z):
         out = np.empty(r.shape, dtype=object)
         out[:] = "spinal_sas"
-        out[r < self.d["cord_radius"]] = "spinal_cord"
+        out[(r < self.d["cord_radius"]) & (z > self.d["cord_gap"])] = "spinal_cord"
         return out
 
     def classify_facet(self, cells, r, z, tol):
         L = self.d["length"]
         flat = np.ptp(z) < tol
         if len(cells) == 2:
-            return "sigma_spinal" if len(set(cells)) == 2 else None
+            if len(set(cells)) != 2:
+                return None
+            return "sigma_truncation" if flat and abs(z.mean() - self.d["cord_gap"]) < tol \
+                else "sigma_spinal"
         if np.max(np.abs(r)) < tol:
             return "axis_fluid" if cells[0] == "spinal_sas" else "axis_porous"
         top = flat and abs(z.mean() - L) < tol
         bot = flat and abs(z.mean()) < tol
         if cells[0] == "spinal_cord":
-            return "cord_cranial_end" if top else ("sigma_truncation" if bot else None)
+            return "cord_cranial_end" if top else None
         if top:
             return "rigid_wall" if self.ends == "closed" else "open_cranial"
         if bot:
