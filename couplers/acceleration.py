@@ -65,6 +65,8 @@ class Acceleration:
         self._steps_begun = 0        # steps begun so far (restart state)
         self._inv_scale = None       # per-entry 1/s_f of the current step
         self.scales = {}             # per-field scales of the current step
+        self._floored = set()        # fields whose scale is still their floor
+        self._rescaled = False
         self._x = self._xt = self._r = None
 
     # ----------------------------------------------------------- life cycle
@@ -85,8 +87,11 @@ class Acceleration:
 
     def observe(self, x, xt, r):
         """Record the iterate ``x``, the participants' output ``x̃`` and ``r``."""
+        self._rescaled = False
         if self._iteration == 0:
             self._set_scales(xt, r)
+        elif self._floored:
+            self._rescaled = self._raise_floored_scales(xt, r)
         self._x, self._xt, self._r = x, xt, r
         self._iteration += 1
 
@@ -105,21 +110,41 @@ class Acceleration:
         return {"omega": math.nan, "qn_used": 0, "qn_filtered": 0, "qn_dropped": 0}
 
     # -------------------------------------------------------------- scaling
+    def _bases_and_floors(self, xt, r):
+        nr, nxt = self.layout.field_norms_many([r, xt], self.reducer)
+        base = nr if self.scaling == "residual" else nxt
+        floors = {}
+        for f in self.layout.fields:
+            floors[f] = _TINY
+            if self.convergence is not None:
+                floors[f] = max(_TINY, self.convergence.absolute_of(f),
+                                self.convergence.relative_of(f) * nxt[f])
+        return base, floors
+
     def _set_scales(self, xt, r):
         lay = self.layout
+        self._floored = set()
         if self.scaling == "none":
             self.scales = {f: 1.0 for f in lay.fields}
         else:
-            nr, nxt = lay.field_norms_many([r, xt], self.reducer)
-            base = nr if self.scaling == "residual" else nxt
-            self.scales = {}
-            for f in lay.fields:
-                floor = _TINY
-                if self.convergence is not None:
-                    floor = max(floor, self.convergence.absolute_of(f),
-                                self.convergence.relative_of(f) * nxt[f])
-                self.scales[f] = max(base[f], floor)
+            base, floors = self._bases_and_floors(xt, r)
+            self.scales = {f: max(base[f], floors[f]) for f in lay.fields}
+            # a field fed only by others is still zero at the first iteration
+            # of the very first step: its scale waits for its first real value
+            self._floored = {f for f in lay.fields if base[f] <= floors[f]}
         self._inv_scale = 1.0 / lay.expand(self.scales)
+
+    def _raise_floored_scales(self, xt, r) -> bool:
+        """Give fields still at their floor the scale of their first residual
+        above it; True if any scale changed (the model must be rebuilt)."""
+        base, floors = self._bases_and_floors(xt, r)
+        raised = {f for f in self._floored if base[f] > floors[f]}
+        for f in raised:
+            self.scales[f] = base[f]
+        self._floored -= raised
+        if raised:
+            self._inv_scale = 1.0 / self.layout.expand(self.scales)
+        return bool(raised)
 
     def scaled(self, v):
         return v * self._inv_scale
@@ -155,11 +180,18 @@ class ConstantRelaxation(Acceleration):
 class Aitken(Acceleration):
     """Aitken's dynamic relaxation ``x ← x + ω_k r_k`` with
     ``ω_k = -ω_{k-1} (r_{k-1} · (r_k - r_{k-1})) / ||r_k - r_{k-1}||²``
-    (dot products of the scaled residuals), ``|ω_k| <= max_omega``.
+    (dot products of the scaled residuals), kept in ``(0, max_omega]``.
+
+    A negative secant factor is replaced by its magnitude: a negative ω
+    amplifies every mode whose eigenvalue is below 1, and Jacobi (parallel)
+    schemes, whose interface spectra are symmetric about 0 for two
+    participants, produce such factors all the time and then stagnate (seen
+    on the Stokes-Biot box: no convergence in 2000 iterations signed,
+    ~175 iterations with the magnitude).
 
     The first ω of the very first step is ``initial_omega``; the first ω of
-    every later step is the last ω of the previous step, sign preserved and
-    its magnitude capped at ``max_omega``.
+    every later step is the last ω of the previous step, capped at
+    ``max_omega``.
     """
 
     type_name = "aitken"
@@ -171,27 +203,27 @@ class Aitken(Acceleration):
         self.initial_omega = float(initial_omega)
         self.max_omega = float(max_omega)
         self.omega = self._cap(self.initial_omega)
-        self._prev_rs = None
+        self._prev_r = None
 
     def _cap(self, w):
-        return math.copysign(min(abs(w), self.max_omega), w)
+        return min(abs(w), self.max_omega)
 
     def begin_step(self):
         super().begin_step()
-        self._prev_rs = None
+        self._prev_r = None
         self.omega = self._cap(self.omega)
 
     def observe(self, x, xt, r):
         super().observe(x, xt, r)
-        rs = self.scaled(r)
-        if self._prev_rs is not None:
-            dr = rs - self._prev_rs
-            num, den = self.reducer.sum(np.array([np.dot(self._prev_rs, dr), np.dot(dr, dr)]))
+        if self._prev_r is not None:  # both scaled now: scales may have been raised
+            rs, prev = self.scaled(r), self.scaled(self._prev_r)
+            dr = rs - prev
+            num, den = self.reducer.sum(np.array([np.dot(prev, dr), np.dot(dr, dr)]))
             if den > 0 and np.isfinite(num) and np.isfinite(den):
                 w = -self.omega * num / den
                 if w != 0.0 and np.isfinite(w):
                     self.omega = self._cap(w)
-        self._prev_rs = rs
+        self._prev_r = r.copy()
 
     def update(self):
         return self._x + self.omega * self._r
@@ -314,9 +346,9 @@ class BaseQNAcceleration(Acceleration):
         super().observe(x, xt, r)
         self._it_filtered = 0
         self._it_dropped = 0
-        if first:
-            self._rebuild()     # new scaling of this step
-        else:
+        if first or self._rescaled:
+            self._rebuild()     # new scaling of this step (or of a late field)
+        if not first:
             col = {"v": r - self._prev_r, "w": xt - self._prev_xt,
                    "step": self._steps_begun - 1, "serial": self._serial}
             self._serial += 1

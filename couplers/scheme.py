@@ -266,8 +266,13 @@ class CouplingScheme:
                 xt = lay.pack(data)
                 r = xt - x
                 nr, nxt = lay.field_norms_many([r, xt], self.reducer)
+                # reference of the divergence bound: each field's first residual
+                # above its absolute floor (a field fed only by others starts at 0)
                 if first is None:
                     first = dict(nr)
+                for f in lay.fields:
+                    if first[f] <= conv.absolute_of(f):
+                        first[f] = nr[f]
                 for f in lay.fields:
                     report.residuals[f].append(nr[f])
                     report.relative_residuals[f].append(
@@ -288,7 +293,7 @@ class CouplingScheme:
                     self._log_iteration(row, None, report)
                     raise CouplingDiverged(
                         f"coupling diverged in step {step}, iteration {k}: residual of "
-                        f"field {bad!r} is {nr[bad]:.3e} (first residual of the step "
+                        f"field {bad!r} is {nr[bad]:.3e} (first significant residual of the step "
                         f"{first[bad]:.3e}, bound factor {conv.divergence_factor:g})",
                         step=step, iteration=k, field=bad, residuals=nr)
                 acc.observe(x, xt, r)

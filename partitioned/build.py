@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 
+from partitioned import parameters as P
 from partitioned import tags as T
 from partitioned.coupled import AbsorptionValve, CoupledProblem, SIGMA_NAMES
 from subsolvers.base import tag_present
@@ -31,7 +32,11 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
     if phys["fluid"]:
         from subsolvers.fluid import FluidSolver
         sub = extract_submesh(bundle, ["fluid"])
+        traction = {}
+        if params["open_end_pressure_amplitude"] and tag_present(sub.facet_tags, T.FACET["open_cranial"]):
+            traction["open_cranial"] = lambda t: -P.open_end_pressure(params, t)  # n.sigma.n = -p
         subs["fluid"] = FluidSolver(sub, mode, params, dt, terms={
+            "traction": traction,
             "trabecular_resistance": phys["trabecular_resistance"],
             "injection": phys["injection"],
             "absorption": phys["absorption_valve"],
@@ -54,7 +59,11 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
                                                 petsc_options=petsc)
     if phys["dura"]:
         from subsolvers.dura import DuraSolver
-        subs["dura"] = DuraSolver(extract_dura(bundle), mode, params, dt, petsc_options=petsc)
+        sub = extract_dura(bundle)
+        # held where it ends: the cranial attachment, Gamma^e, or a segment's cut
+        held = tuple(n for n in ("rigid_wall", "dura_end", "open_cranial", "open_caudal")
+                     if tag_present(sub.facet_tags, T.FACET[n]))
+        subs["dura"] = DuraSolver(sub, mode, params, dt, held=held, petsc_options=petsc)
     valve = None
     if phys["absorption_valve"]:
         threshold = params["absorption_threshold"]  # absolute [Pa]; nan: measured

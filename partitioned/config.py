@@ -88,6 +88,7 @@ _PARAMETER_CHECKS = {
     "absorption_coefficient": _non_negative,
     "absorption_threshold": lambda v: None,  # nan = measured from the physiological cycle
     "rest_pressure": lambda v: None,
+    "open_end_pressure_amplitude": lambda v: None,
     "injection_volume": _non_negative, "injection_duration": _positive,
     "injection_start": _non_negative,
 }
@@ -365,7 +366,7 @@ def _resolve_physics(cfg):
                           f"one cycle ({t['cycle_period']} s) after time.start_time; or give the "
                           "threshold in Pa")
     enclosed = (phys["fluid"] and not phys["poroelastic"]
-                and cfg["geometry"]["options"].get("ends", "closed") != "open")
+                and cfg["geometry"]["options"].get("ends", "closed") == "closed")
     if enclosed and gen in ("cns", "spinal_canal") and phys["dura"]:
         raise ConfigError("rigid tissue in a closed geometry with a Dirichlet-Neumann dura coupling: "
                           "the fluid block is fully enclosed by velocity data (incompressibility "

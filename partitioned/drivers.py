@@ -24,6 +24,7 @@ BLOOD_INFLOW_COEFFICIENTS = np.array([
     (1.056115396522858774e-02, 6.512830110700565456e-02),
 ])
 CARDIAC_PERIOD = 1.0  # s
+BLOOD_INFLOW_PEAK_ML = 8.414  # mL/s, max of the series (at t = 0.164 s; tests/test_drivers.py)
 
 
 def blood_inflow_ml(t, period: float = CARDIAC_PERIOD):

@@ -42,6 +42,9 @@ TABLE = {
                              "nan = max of the mean absorption-region pressure over the last physiological cycle"),
     # initial state
     "rest_pressure": (600.0, "Pa", "p_0^f", "CSF and ISF pressure at rest"),
+    # drive of truncated segments
+    "open_end_pressure_amplitude": (0.0, "Pa", "P^{open}", "amplitude of the cardiac-shaped CSF "
+                                    "pressure wave (deviation) on an open cranial end"),
     # intrathecal injection
     "injection_volume": (1.0e-6, "m^3", "V^injt", "injected volume (1 mL)"),
     "injection_duration": (60.0, "s", "T^injt", "duration of the constant-rate injection"),
@@ -78,3 +81,10 @@ def injection_rate(params, t: float) -> float:
     """Constant injection rate Q^injt(t) [m^3/s] inside the injection window."""
     t0, T = params["injection_start"], params["injection_duration"]
     return params["injection_volume"] / T if t0 < t <= t0 + T else 0.0
+
+
+def open_end_pressure(params, t: float) -> float:
+    """CSF pressure deviation [Pa] on an open cranial end: the cardiac
+    waveform Q^blood(t) scaled so that its maximum is the amplitude."""
+    from partitioned.drivers import BLOOD_INFLOW_PEAK_ML, blood_inflow_ml
+    return params["open_end_pressure_amplitude"] * float(blood_inflow_ml(t)) / BLOOD_INFLOW_PEAK_ML

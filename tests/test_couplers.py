@@ -191,8 +191,8 @@ def test_aitken_omega_carried_over_steps():
     r1 = sch.advance(1, 0.5)
     assert r0.omega[0] == 0.4
     last = [w for w in r0.omega if not np.isnan(w)][-1]
-    # ω of the first iteration of step 1 is the last ω of step 0 (capped, signed)
-    assert r1.omega[0] == np.copysign(min(abs(last), 0.8), last)
+    # ω of the first iteration of step 1 is the last ω of step 0 (capped, positive)
+    assert r1.omega[0] == min(abs(last), 0.8)
     assert all(abs(w) <= 0.8 for w in r0.omega + r1.omega if not np.isnan(w))
 
 

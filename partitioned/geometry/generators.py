@@ -25,7 +25,7 @@ import numpy as np
 from .. import tags
 
 # Bump when a generator changes its output: part of the cache key.
-GENERATOR_VERSION = "2"
+GENERATOR_VERSION = "4"
 
 LEVELS = tuple(lv for lv in tags.SPINAL_LEVELS)  # cross-sections (L2 = injection)
 
@@ -70,15 +70,16 @@ DEFAULTS = {
 
 OPTIONS = {
     "cns": {},
-    "spinal_canal": {"ends": ("closed", "open")},
+    "spinal_canal": {"ends": ("closed", "open", "cranial_open")},
     "box": {"fluid_region": ("spinal_sas", "cranial_sas"),
-            "porous_region": ("spinal_cord", "parenchyma", "brain_stem")},
+            "porous_region": ("spinal_cord", "parenchyma", "brain_stem"),
+            "fluid_top": ("wall", "open")},
     "channel": {"fluid_region": ("spinal_sas", "cranial_sas")},
 }
 OPTION_DEFAULTS = {
     "cns": {},
     "spinal_canal": {"ends": "closed"},
-    "box": {"fluid_region": "spinal_sas", "porous_region": "spinal_cord"},
+    "box": {"fluid_region": "spinal_sas", "porous_region": "spinal_cord", "fluid_top": "wall"},
     "channel": {"fluid_region": "spinal_sas"},
 }
 MODES = {
@@ -376,10 +377,10 @@ class CanalProfile:
         bot = flat and abs(z.mean()) < tol
         if cells[0] == "spinal_cord":
             return "cord_cranial_end" if top else None
-        if top:
+        if top:  # "cranial_open": a segment below the foramen magnum, closed caudally
             return "rigid_wall" if self.ends == "closed" else "open_cranial"
         if bot:
-            return "dura_end" if self.ends == "closed" else "open_caudal"
+            return "open_caudal" if self.ends == "open" else "dura_end"
         return "dura"
 
     def size(self, r, z):
@@ -430,6 +431,7 @@ class BoxGeometry:
     def __init__(self, d, opts, mode):
         self.d, self.mode = d, mode
         self.fluid, self.porous = opts["fluid_region"], opts["porous_region"]
+        self.open_top = opts["fluid_top"] == "open"
         if d["fluid_height"] < 0 or d["porous_height"] < 0 or d["fluid_height"] + d["porous_height"] <= 0:
             raise ValueError("box heights must be >= 0 and not both zero")
 
@@ -461,7 +463,10 @@ class BoxGeometry:
     def classify_facet(self, cells, r, z, tol):
         if len(cells) == 2:
             return "sigma_spinal" if len(set(cells)) == 2 else None
-        return "wall" if cells[0] == self.fluid else "porous_outer"
+        if cells[0] != self.fluid:
+            return "porous_outer"
+        top = np.ptp(z) < tol and abs(z.mean() - self.d["fluid_height"]) < tol
+        return "open_cranial" if (top and self.open_top) else "wall"
 
     def size(self, r, z):
         return self.d["h"]

@@ -1,0 +1,95 @@
+"""Converged partitioned steps are the monolithic solution of the same
+discrete system (issue 4), for every acceleration x scheme, on every kind of
+scene: Sigma only, Sigma and Gamma^d, 3D, the full CNS with injection and an
+open absorption valve, and two-participant scenes (rigid dura, rigid tissue).
+
+Tolerance: the coupling is converged to 1e-10 relative per field; the error
+of the iterate is the residual amplified by ||(I - J)^-1|| of the interface
+map (at most ~1/(1 - 0.99) = 100 for the slowest modes measured here) and
+by the subsolvers' own conditioning from interface data to interior fields,
+so 1e-7 on the full solution vectors leaves a factor ~10 of margin over that
+bound while still failing at once if any block were discretised differently
+(a wrong sign or a missing term gives O(1) differences).
+
+Parameter regime: with the seed's dt = 12.5 ms and storage c = 1e-6 1/Pa
+the Dirichlet-Neumann map on Sigma has eigenvalues down to about -1100
+(undrained tissue against fluid inertia, ~ -dt^2 / (rho c h^2)) and near +1
+(the Beavers-Joseph-Saffman friction), so constant relaxation needs
+omega < 0.002 and cannot reach 1e-10 in a test (see the issue-4 note and
+``partitioned/stability.py``). The equivalence itself does not depend on
+the regime, so these scenes use dt = 0.5 ms, c = 1e-4 1/Pa and gamma = 0.01,
+where every method converges; the stable omega of constant relaxation is
+computed from each scene's own interface spectrum, not guessed.
+"""
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from partitioned import compare, stability
+from partitioned.build import build_problem
+from partitioned.config import load_config
+from partitioned.scene import Scene
+from partitioned.timeloop import make_solver
+
+STEPS = 3
+REGIME = ["time.dt=5e-4", "time.end_time=0.01", "parameters.storage_coefficient=1e-4",
+          "parameters.slip_rate_coefficient=0.01"]
+SCENES = {
+    "box_planar": ("configs/fluid_porous_box.toml", []),
+    "segment_axisymmetric": ("configs/spinal_segment.toml", ["geometry.refinement=-1"]),
+    "segment_3d": ("configs/spinal_segment_3d.toml", ["geometry.refinement=-1"]),
+    "cns_injection_valve_open": ("configs/cns_injection.toml", [
+        "geometry.refinement=-1", "parameters.absorption_threshold=590.0"]),
+    "rigid_dura_segment": ("configs/spinal_segment.toml", ["geometry.refinement=-1", "physics.dura=false"]),
+    "rigid_tissue_segment": ("configs/rigid_tissue_segment.toml", ["geometry.refinement=-1"]),
+}
+
+
+def _omega(cfg, problem, scheme, initial):
+    """The best constant relaxation factor from the scene's own spectrum (the
+    dominant eigenvalue, by power iteration, for large interfaces)."""
+    solver = make_solver(compare.variant_config(cfg, "partitioned", scheme), problem, None)
+    t = cfg["time"]["dt"]
+    sweep = stability.Sweep(solver, t)
+    if sweep.size <= 800:
+        J, _ = stability.interface_jacobian(solver, t)
+        omega, rho = stability.best_omega(np.linalg.eigvals(J))
+    else:
+        lam = stability.dominant_eigenvalue(solver, t)
+        omega = 0.8 * stability.largest_stable_omega([lam])
+    initial.restore()
+    return omega
+
+
+@pytest.fixture(scope="module", params=list(SCENES))
+def scene(request):
+    path, extra = SCENES[request.param]
+    cfg = load_config(path, REGIME + extra)
+    problem = build_problem(cfg, Scene.from_config(cfg))
+    return request.param, cfg, problem
+
+
+def test_partitioned_equals_monolithic(scene, capsys):
+    name, cfg, problem = scene
+    initial = compare.InitialState(problem)
+    omegas = {s: _omega(cfg, problem, s, initial) for s in ("serial", "parallel")}
+    variants = [(s, a) for s in ("serial", "parallel") for a in (
+        {"type": "constant", "omega": omegas[s]},
+        # Aitken's secant factor bounded by the stable range of this spectrum
+        {"type": "aitken", "omega": omegas[s], "max_omega": omegas[s]},
+        {"type": "iqn-ils", "omega": 0.1})]
+    _, rows = compare.compare(cfg, problem, variants, steps=STEPS, relative_tolerance=1e-10,
+                              max_iterations=2000)
+    with capsys.disabled():
+        if MPI.COMM_WORLD.rank == 0:
+            print(f"\n{name}:")
+            for r in rows[1:]:
+                errs = {k[6:]: v for k, v in r.items() if k.startswith("error_") and k != "error_quantities"}
+                print(f"  {r['method']:34s} iterations/step {r['mean_iterations']:7.1f} (max {r['max_iterations']:4d})"
+                      f"  max rel. difference {max(errs.values(), default=float('nan')):.1e}  {r['status'][:60]}")
+    for r in rows[1:]:
+        assert r["status"] == "ok", (r["method"], r["status"])
+        assert r["steps"] == STEPS
+        for key, value in r.items():
+            if key.startswith("error_") and key != "error_quantities":
+                assert value <= 1e-7, (r["method"], key, value)
