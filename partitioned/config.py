@@ -77,7 +77,9 @@ _PARAMETER_CHECKS = {
     "biot_coefficient": lambda v: None if 0 < v <= 1 else "must lie in (0, 1]",
     "storage_coefficient": _non_negative,
     "permeability": _positive,
-    "slip_rate_coefficient": _non_negative,
+    # gamma = 0 (free slip) would drop the BJS term from the forms entirely,
+    # which the subsolvers' block structure does not support yet
+    "slip_rate_coefficient": _positive,
     "dura_density": _positive, "dura_youngs_modulus": _positive,
     # the seed's plane-stress membrane uses nu^d = 0.5, which stays finite
     "dura_poisson_ratio": lambda v: None if -1 < v <= 0.5 else "must lie in (-1, 0.5]",

@@ -21,6 +21,8 @@ the regime, so these scenes use dt = 0.5 ms, c = 1e-4 1/Pa and gamma = 0.01,
 where every method converges; the stable omega of constant relaxation is
 computed from each scene's own interface spectrum, not guessed.
 """
+from pathlib import Path
+
 import numpy as np
 import pytest
 from mpi4py import MPI
@@ -37,11 +39,21 @@ REGIME = ["time.dt=5e-4", "time.end_time=0.01", "parameters.storage_coefficient=
 SCENES = {
     "box_planar": ("configs/fluid_porous_box.toml", []),
     "segment_axisymmetric": ("configs/spinal_segment.toml", ["geometry.refinement=-1"]),
-    "segment_3d": ("configs/spinal_segment_3d.toml", ["geometry.refinement=-1"]),
+    "segment_3d": ("configs/spinal_segment_3d.toml", [
+        "geometry.refinement=0", "geometry.dimensions.length=0.03", "geometry.dimensions.cord_gap=0.005",
+        "geometry.dimensions.h=0.002"]),
     "cns_injection_valve_open": ("configs/cns_injection.toml", [
-        "geometry.refinement=-1", "parameters.absorption_threshold=590.0"]),
+        # the dura's added mass (at small dt) and the brain's undrained modes
+        # (at large dt) both grow on the full CNS: a stiffer dura and a more
+        # compressible, more compliant tissue keep every method converging
+        "geometry.refinement=-1", "parameters.absorption_threshold=590.0", "time.dt=2e-3",
+        "time.end_time=0.02", "parameters.storage_coefficient=1e-2",
+        "parameters.tissue_poisson_ratio=0.3", "parameters.dura_youngs_modulus=2e8"]),
     "rigid_dura_segment": ("configs/spinal_segment.toml", ["geometry.refinement=-1", "physics.dura=false"]),
-    "rigid_tissue_segment": ("configs/rigid_tissue_segment.toml", ["geometry.refinement=-1"]),
+    # no tissue: the regime above would put the dura coupling in its
+    # added-mass range (eigenvalues ~ -1/(2.7e-3)); the seed's dt keeps it mild
+    "rigid_tissue_segment": ("configs/rigid_tissue_segment.toml", [
+        "geometry.refinement=-1", "time.dt=0.0125", "time.end_time=0.1"]),
 }
 
 
@@ -64,7 +76,7 @@ def _omega(cfg, problem, scheme, initial):
 @pytest.fixture(scope="module", params=list(SCENES))
 def scene(request):
     path, extra = SCENES[request.param]
-    cfg = load_config(path, REGIME + extra)
+    cfg = load_config(path, REGIME + extra)  # later entries win
     problem = build_problem(cfg, Scene.from_config(cfg))
     return request.param, cfg, problem
 
@@ -78,8 +90,10 @@ def test_partitioned_equals_monolithic(scene, capsys):
         # Aitken's secant factor bounded by the stable range of this spectrum
         {"type": "aitken", "omega": omegas[s], "max_omega": omegas[s]},
         {"type": "iqn-ils", "omega": 0.1})]
-    _, rows = compare.compare(cfg, problem, variants, steps=STEPS, relative_tolerance=1e-10,
-                              max_iterations=2000)
+    runs, rows = compare.compare(cfg, problem, variants, steps=STEPS, relative_tolerance=1e-10,
+                                 max_iterations=2000)
+    if cfg["physics"]["absorption_valve"]:  # the scene must exercise the open valve
+        assert all(q["valve.absorption_rate_ml_per_s"] > 0 for q in runs[0].quantities)
     with capsys.disabled():
         if MPI.COMM_WORLD.rank == 0:
             print(f"\n{name}:")
@@ -93,3 +107,41 @@ def test_partitioned_equals_monolithic(scene, capsys):
         for key, value in r.items():
             if key.startswith("error_") and key != "error_quantities":
                 assert value <= 1e-7, (r["method"], key, value)
+
+
+ROBUST = ("fluid.flow_rate", "fluid.mean_pressure", "poroelastic.icp", "poroelastic.mean_pressure",
+          "dura.volume_change", "dura.max_radial_displacement")
+
+
+def test_two_processes_give_the_serial_answer(tmp_path):
+    """The axisymmetric segment (fluid, cord, dura) under mpirun -n 2 and on
+    one process: monolithic and partitioned quantities agree to 1e-10
+    (coupling converged to 1e-12; the remaining differences are the
+    round-off of differently ordered sums and of MUMPS's parallel pivoting)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    path, extra = SCENES["segment_axisymmetric"]
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
+               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+    results = {}
+    for n in (1, 2):
+        out = tmp_path / f"n{n}.json"
+        cmd = ["mpirun", "--oversubscribe", "-n", str(n), sys.executable,
+               str(Path(__file__).parent / "mpi_equivalence.py"), path, str(out)] + REGIME + extra
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        results[n] = json.loads(out.read_text())
+    for method, serial in results[1]["quantities"].items():
+        parallel = results[2]["quantities"][method]
+        assert len(parallel) == len(serial) == STEPS
+        for key in serial[0]:
+            if not key.startswith(ROBUST):
+                continue
+            scale = max(abs(q[key]) for q in serial)
+            for a, b in zip(serial, parallel):
+                assert abs(a[key] - b[key]) <= 1e-10 * scale, (method, key, a[key], b[key])
+    for r in results[2]["rows"][1:]:
+        assert r["status"] == "ok"
+        assert all(v <= 1e-7 for k, v in r.items() if k.startswith("error_") and k != "error_quantities")
