@@ -56,7 +56,7 @@ GENERATORS = ("cns", "spinal_canal", "box", "channel")
 MODES = ("axisymmetric", "3d", "planar")
 QUANTITIES = ("icp", "foramen_magnum_flow", "level_flows", "level_pressures",
               "absorption", "injection", "dura_displacement", "cord_displacement",
-              "volumes")
+              "volumes")  # groups of partitioned.outputs.QUANTITY_GROUPS
 
 # Which regions/boundaries each generator provides, so that inconsistent
 # scenes are refused before meshing. Options may remove some (see _regions).

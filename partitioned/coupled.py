@@ -27,6 +27,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from partitioned import compat
+from partitioned import parameters as P
 from partitioned.interface import Transfer
 from subsolvers.linear_solver import DirectSolver
 
@@ -133,6 +134,9 @@ class CoupledProblem:
         q = {}
         for name, sub in self.subsolvers.items():
             q.update({f"{name}.{k}": v for k, v in sub.quantities().items()})
+        fluid = self.subsolvers.get("fluid")
+        if fluid is not None and fluid.terms.get("injection"):
+            q["fluid.injection_rate_ml_per_s"] = 1e6 * P.injection_rate(fluid.params, t)
         if self.valve is not None:
             q["valve.absorption_rate_ml_per_s"] = 1e6 * self.valve.rate(self._absorption_pressure())
         return q

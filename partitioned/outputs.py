@@ -13,6 +13,27 @@ import numpy as np
 from mpi4py import MPI
 
 
+#: output.quantities names -> which recorded quantities they select
+QUANTITY_GROUPS = {
+    "icp": ("poroelastic.icp",),
+    "foramen_magnum_flow": ("fluid.flow_rate_foramen_magnum", "fluid.mean_pressure_foramen_magnum"),
+    "level_flows": ("fluid.flow_rate_level_",),
+    "level_pressures": ("fluid.mean_pressure_level_",),
+    "absorption": ("valve.", "fluid.mean_pressure_absorption", "fluid.absorption"),
+    "injection": ("fluid.injection",),
+    "dura_displacement": ("dura.",),
+    "cord_displacement": ("poroelastic.displacement_", "poroelastic.max_displacement"),
+    "volumes": ("fluid.fluid_volume", "poroelastic.tissue_volume_change", "dura.volume_change",
+                "poroelastic.mean_pressure_"),
+}
+
+
+def select_quantities(quantities: dict, names) -> dict:
+    """The quantities the config's ``output.quantities`` asks for."""
+    prefixes = tuple(p for n in names for p in QUANTITY_GROUPS[n])
+    return {k: v for k, v in quantities.items() if k.startswith(prefixes)}
+
+
 class QuantityRecorder:
     """``quantities.csv``: time, step, coupling iterations and every subsolver's
     quantities of interest, one flushed row per step (rank 0 writes)."""
@@ -84,7 +105,7 @@ def plot_quantities(csv_path: Path, png_path: Path, title: str = ""):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    q = read_quantities(csv_path)
+    q = read_quantities(csv_path) if Path(csv_path).exists() else {}
     if not q or len(q["time"]) < 2:
         return None
     groups = {}

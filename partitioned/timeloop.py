@@ -16,7 +16,8 @@ from mpi4py import MPI
 
 from partitioned.config import end_time
 from partitioned.coupled import FIELD_KIND, MonolithicSolver, PartitionedSolver
-from partitioned.outputs import FieldWriter, QuantityRecorder, plot_quantities, write_summary
+from partitioned.outputs import (FieldWriter, QuantityRecorder, plot_quantities, select_quantities,
+                                 write_summary)
 
 
 def make_scheme_factory(cfg: dict, log_path: Path | None):
@@ -79,7 +80,8 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
             its = solver.step(k, t).iterations
             iterations.append(its)
             problem.advance(t)
-            recorder.record({"time": t, "step": k, "iterations": its, **problem.quantities(t)})
+            recorder.record({"time": t, "step": k, "iterations": its,
+                             **select_quantities(problem.quantities(t), cfg["output"]["quantities"])})
             fields.write(k, t)
             bar.update(1)
             bar.set_postfix(t=f"{t:.4f}s", its=its)
