@@ -140,6 +140,14 @@ class Subsolver:
         """Accept the current solution as the previous-step state."""
         raise NotImplementedError
 
+    def checkpoint_functions(self) -> dict:
+        """name -> dolfinx Function on ``self.W``: everything a checkpoint must
+        hold so that a loaded subsolver behaves bit-identically."""
+        raise NotImplementedError
+
+    def _after_checkpoint_load(self):
+        """Hook: recompute derived state after :meth:`load_checkpoint`."""
+
     # shared machinery --------------------------------------------------------
     def factorize(self):
         if self._solver is None:
@@ -164,6 +172,159 @@ class Subsolver:
         self.solution.x.scatter_forward()
         b.destroy()
         return self.output_values()
+
+    # checkpoints -------------------------------------------------------------
+    def _checkpoint_keys(self):
+        """(local dofs, labels, coordinates) of the owned dofs of ``self.W``:
+        ``labels[i] = (sub-field, component)`` of dof ``local[i]`` (sub-field 0
+        for a space that is not mixed). Coordinates come from owned dofs only
+        (ghost dof coordinates of a submesh are unreliable on 0.5.2)."""
+        if getattr(self, "_ckpt_keys", None) is not None:
+            return self._ckpt_keys
+        W = self.W
+        n_owned = W.dofmap.index_map.size_local * W.dofmap.index_map_bs
+        if W.num_sub_spaces == 0 or W.dofmap.index_map_bs > 1:   # scalar or plain vector
+            parts = [(W, np.arange(n_owned, dtype=np.int64))]
+        else:
+            parts = [(V, np.asarray(m, dtype=np.int64))
+                     for V, m in (W.sub(k).collapse() for k in range(W.num_sub_spaces))]
+        local, labels, coords = [], [], []
+        for k, (V, parent) in enumerate(parts):
+            bs = V.dofmap.index_map_bs
+            nV = V.dofmap.index_map.size_local * bs
+            i = np.arange(min(nV, parent.size), dtype=np.int64)
+            i = i[parent[i] < n_owned]
+            X = V.tabulate_dof_coordinates()
+            local.append(parent[i])
+            labels.append(np.column_stack([np.full(i.size, k), i % bs]).astype(np.int32))
+            coords.append(np.asarray(X[i // bs], dtype=np.float64).reshape(-1, 3))
+        local = np.concatenate(local)
+        if local.size != n_owned or np.unique(local).size != n_owned:
+            raise RuntimeError(f"{self.name}: the owned dofs of the sub-spaces do not cover the "
+                               f"owned dofs of W ({local.size} of {n_owned})")
+        self._ckpt_keys = (local, np.concatenate(labels), np.concatenate(coords))
+        return self._ckpt_keys
+
+    def _checkpoint_fields(self) -> dict:
+        fns = self.checkpoint_functions()
+        im, bs = self.W.dofmap.index_map, self.W.dofmap.index_map_bs
+        size = (im.size_local + im.num_ghosts) * bs
+        for name, fn in fns.items():
+            if fn.x.array.size != size:
+                raise TypeError(f"{self.name}: checkpoint function {name!r} is not on self.W")
+        return fns
+
+    def save_checkpoint(self, group):
+        """Write :meth:`checkpoint_functions` into an h5py group. Collective:
+        the owned dofs are gathered to rank 0, which alone writes (the other
+        ranks' ``group`` is ignored and may be None). Each dof is stored with
+        its label (sub-field, component) and coordinates, so a checkpoint
+        written on N processes loads on M; attrs: subsolver, dt, mode."""
+        local, labels, coords = self._checkpoint_keys()
+        fns = self._checkpoint_fields()
+        mine = (labels, coords, {k: f.x.array[local] for k, f in fns.items()})
+        parts = self.comm.gather(mine, root=0)
+        if self.comm.rank != 0:
+            return
+        data = {"label": np.concatenate([p[0] for p in parts]),
+                "coordinates": np.concatenate([p[1] for p in parts])}
+        for key in ("label", "coordinates", "values"):
+            if key in group:
+                del group[key]
+        for key, arr in data.items():
+            group.create_dataset(key, data=arr)
+        vg = group.create_group("values")
+        for name in fns:
+            vg.create_dataset(name, data=np.concatenate([p[2][name] for p in parts]))
+        group.attrs["subsolver"] = self.name
+        group.attrs["dt"] = float(self.dt)
+        group.attrs["mode"] = str(self.mode)
+
+    def _match_checkpoint(self, group, labels, coords, names):
+        """Rank 0: stored values of ``names`` in the order of the gathered
+        (labels, coords); raises ValueError (clear message) on any mismatch."""
+        from scipy.spatial import cKDTree
+        attrs = group.attrs
+        if "subsolver" not in attrs or "label" not in group:
+            raise ValueError(f"{self.name}: group {group.name!r} holds no subsolver checkpoint")
+        who = str(attrs["subsolver"])
+        if who != self.name:
+            raise ValueError(f"checkpoint {group.name!r} was written by the {who!r} subsolver; "
+                             f"it cannot be loaded into the {self.name!r} subsolver")
+        if str(attrs["mode"]) != str(self.mode):
+            raise ValueError(f"{self.name}: checkpoint mode {str(attrs['mode'])!r} != this "
+                             f"subsolver's mode {self.mode!r}")
+        dt = float(attrs["dt"])
+        if not np.isclose(dt, self.dt, rtol=1e-12, atol=0.0):
+            raise ValueError(f"{self.name}: checkpoint dt = {dt!r} s != this subsolver's "
+                             f"dt = {self.dt!r} s")
+        missing = [n for n in names if n not in group["values"]]
+        if missing:
+            raise ValueError(f"{self.name}: checkpoint lacks the function(s) {missing}")
+        lab_s = np.asarray(group["label"]).reshape(-1, 2)
+        xyz_s = np.asarray(group["coordinates"]).reshape(-1, 3)
+        if lab_s.shape[0] != labels.shape[0]:
+            raise ValueError(f"{self.name}: checkpoint does not match this mesh "
+                             f"({lab_s.shape[0]} stored dofs, {labels.shape[0]} here)")
+        # mesh size: the smallest distance between two dofs of one label here
+        keys_s = [tuple(k) for k in np.unique(lab_s, axis=0)]
+        keys = [tuple(k) for k in np.unique(labels, axis=0)]
+        if keys_s != keys:
+            raise ValueError(f"{self.name}: checkpoint does not match this space (labels "
+                             f"(sub-field, component) {keys_s} stored, {keys} here)")
+        sel_s = [np.flatnonzero((lab_s == k).all(axis=1)) for k in keys]
+        sel = [np.flatnonzero((labels == k).all(axis=1)) for k in keys]
+        trees = [cKDTree(coords[j]) for j in sel]
+        h = np.inf
+        for t, j in zip(trees, sel):
+            if j.size > 1:
+                h = min(h, float(t.query(coords[j], k=2)[0][:, 1].min()))
+        if not np.isfinite(h) or h <= 0.0:
+            h = max(1.0, float(np.abs(coords).max(initial=0.0)))
+        tol = 1e-6 * h
+        order = np.empty(labels.shape[0], dtype=np.int64)
+        for k, js, j in zip(keys, sel_s, sel):
+            if js.size != j.size:
+                raise ValueError(f"{self.name}: checkpoint does not match this mesh (label {k}: "
+                                 f"{js.size} stored dofs, {j.size} here)")
+            dist, idx = cKDTree(xyz_s[js]).query(coords[j])
+            if dist.size and (dist.max() > tol or np.unique(idx).size != idx.size):
+                raise ValueError(f"{self.name}: checkpoint does not match this mesh (label {k}: "
+                                 f"dof distance {dist.max():.3e} m, tolerance {tol:.3e} m = "
+                                 "1e-6 x the smallest dof spacing)")
+            order[j] = js[idx]
+        return {n: np.asarray(group["values"][n])[order] for n in names}
+
+    def load_checkpoint(self, group):
+        """Read a checkpoint of :meth:`save_checkpoint` into
+        :meth:`checkpoint_functions` (any process count of the writer).
+        Collective: the owned dof keys are gathered to rank 0, which alone
+        reads ``group`` (ignored on the other ranks), matches them by (label,
+        coordinates) and sends back the values; ghosts are then scattered.
+        Raises ValueError if subsolver, mode, dt or the mesh do not match."""
+        local, labels, coords = self._checkpoint_keys()
+        fns = self._checkpoint_fields()
+        names = list(fns)
+        parts = self.comm.gather((labels, coords), root=0)
+        chunks, err = None, None
+        if self.comm.rank == 0:
+            try:
+                vals = self._match_checkpoint(group,
+                                              np.concatenate([p[0] for p in parts]),
+                                              np.concatenate([p[1] for p in parts]), names)
+                bounds = np.cumsum([0] + [p[0].shape[0] for p in parts])
+                chunks = [{n: v[a:b] for n, v in vals.items()}
+                          for a, b in zip(bounds[:-1], bounds[1:])]
+            except Exception as e:  # noqa: BLE001  (re-raised on every rank below)
+                err = (isinstance(e, (ValueError, KeyError)), f"{e}")
+        err = self.comm.bcast(err, root=0)
+        if err is not None:
+            raise (ValueError if err[0] else RuntimeError)(err[1])
+        mine = self.comm.scatter(chunks, root=0)
+        for name, fn in fns.items():
+            fn.x.array[local] = mine[name]
+            fn.x.scatter_forward()
+        self._after_checkpoint_load()
 
     def fields(self) -> list:
         """The solution's fields as separate functions, for output (VTK keeps

@@ -241,7 +241,7 @@ class DuraSolver(Subsolver):
         self.outputs["dura_velocity"] = CouplingOutput(
             "dura_velocity", W, owned_nodes, self.O, "m/s")
 
-        # node data for QoIs/checkpoints
+        # node data for QoIs
         self._x_nodes = W.tabulate_dof_coordinates()
         ref = np.asarray(self._ref_fn(self._x_nodes.T), dtype=float).T  # (nodes, gdim)
         norm = np.linalg.norm(ref, axis=1)
@@ -387,50 +387,10 @@ class DuraSolver(Subsolver):
         return out
 
     # ------------------------------------------------------ checkpoints
-    def _gather_nodes(self, arrays):
-        xs = self.comm.gather(self._x_nodes[: self.n_owned], root=0)
-        data = [self.comm.gather(a.reshape(-1, self.bs)[: self.n_owned], root=0) for a in arrays]
-        if self.comm.rank != 0:
-            return None, None
-        return np.concatenate(xs), [np.concatenate(d) for d in data]
-
-    def save_checkpoint(self, group):
-        """Write (u_n, d_n, u) into an h5py group. Collective; only rank 0
-        writes (``group`` may be None on the other ranks). Values are keyed by
-        node coordinates, so a checkpoint loads on any number of processes."""
-        x, data = self._gather_nodes([self.u_n.x.array, self.d_n.x.array, self.solution.x.array])
-        if self.comm.rank == 0:
-            for key in ("x", "u_n", "d_n", "u"):
-                if key in group:
-                    del group[key]
-            group["x"] = x
-            group["u_n"], group["d_n"], group["u"] = data
-            group.attrs["dt"] = self.dt
-            group.attrs["mode"] = self.mode
-
-    def load_checkpoint(self, group):
-        """Read a checkpoint written by :meth:`save_checkpoint` (collective;
-        rank 0 reads). Raises if the nodes do not match this mesh."""
-        from scipy.spatial import cKDTree
-        if self.comm.rank == 0:
-            payload = (np.asarray(group["x"]), np.asarray(group["u_n"]),
-                       np.asarray(group["d_n"]), np.asarray(group["u"]))
-        else:
-            payload = None
-        x, u_n, d_n, u = self.comm.bcast(payload, root=0)
-        # owned nodes only (ghost node coordinates of a submesh are not
-        # reliable on 0.5.2); ghosts are filled by a scatter
-        mine = self._x_nodes[: self.n_owned]
-        dist, idx = cKDTree(x).query(mine) if len(mine) else (np.zeros(0), np.zeros(0, int))
-        scale = max(float(np.abs(x).max()), 1e-300)
-        bad = int(dist.size > 0 and dist.max() > 1e-10 * scale)
-        if self.comm.allreduce(bad, op=MPI.MAX):
-            raise ValueError("dura: checkpoint nodes do not match this mesh")
-        for fn, val in ((self.u_n, u_n), (self.d_n, d_n), (self.solution, u)):
-            fn.x.array[: self.n_owned * self.bs] = val[idx].ravel()
-            fn.x.scatter_forward()
-        # the state is the accepted (advanced) one: the current d is d_n
-        self.d.x.array[:] = self.d_n.x.array
+    def checkpoint_functions(self) -> dict:
+        """(u_n, d_n), the current velocity u and displacement d (format and
+        loading: base)."""
+        return {"u_n": self.u_n, "d_n": self.d_n, "u": self.solution, "d": self.d}
 
     def destroy(self):
         if self._solver is not None:

@@ -198,10 +198,8 @@ class FluidSolver(Subsolver):
         self._map_u = np.asarray(self._map_u, dtype=np.int32)
         self._map_p = np.asarray(self._map_p, dtype=np.int32)
         self.solution = dolfinx.fem.Function(W, name="fluid")
-        # previous step (u_n, p_n); an own copy (a Function's Vec dies with it in 0.9)
-        self._state_fn = dolfinx.fem.Function(W)
-        self.x_n = compat.petsc_vec(self._state_fn).copy()
-        self.x_n.zeroEntries()
+        # previous step (u_n, p_n); its PETSc Vec is :attr:`x_n`
+        self.previous = dolfinx.fem.Function(W, name="fluid_previous")
         self._n_owned = W.dofmap.index_map.size_local * W.dofmap.index_map_bs
 
         # ---------------------------------------------------- Dirichlet dofs
@@ -565,19 +563,25 @@ class FluidSolver(Subsolver):
         z.scale(-1.0)
         return z
 
+    @property
+    def x_n(self):
+        """The previous-step state (u_n, p_n) as a PETSc Vec (a view of
+        :attr:`previous`: do not keep it beyond the solver's life)."""
+        return compat.petsc_vec(self.previous)
+
     def advance(self):
-        compat.petsc_vec(self.solution).copy(self.x_n)
+        self.previous.x.array[:] = self.solution.x.array
+        self.previous.x.scatter_forward()
 
     def set_velocity(self, f):
         """Set the previous-step velocity u_n by interpolating f (a callable
         x -> values, or a Function of V_aux); pressure part untouched."""
         g = dolfinx.fem.Function(self.V_aux)
         g.interpolate(f)
-        arr = self.x_n.getArray()
         mp = self._map_u
         owned = mp < self._n_owned
-        arr[mp[owned]] = g.x.array[owned]
-        self.x_n.setArray(arr)
+        self.previous.x.array[mp[owned]] = g.x.array[owned]
+        self.previous.x.scatter_forward()
 
     # ------------------------------------------------------ quantities
     def quantities(self) -> dict:
@@ -590,66 +594,9 @@ class FluidSolver(Subsolver):
         return out
 
     # ------------------------------------------------------ checkpoints
-    def _dof_keys(self):
-        """(field, coordinates) of the owned W dofs: field k < gdim is velocity
-        component k, field gdim the pressure."""
-        if getattr(self, "_keys", None) is None:
-            n = self._n_owned
-            field = np.full(n, -1, dtype=np.int32)
-            coords = np.zeros((n, 3))
-            bs = self.V_aux.dofmap.index_map_bs
-            Xv = self.V_aux.tabulate_dof_coordinates()
-            Xq = self.Q_aux.tabulate_dof_coordinates()
-            iu = np.arange(self._map_u.size)
-            m = self._map_u < n
-            field[self._map_u[m]] = iu[m] % bs
-            coords[self._map_u[m]] = Xv[iu[m] // bs]
-            ip = np.arange(self._map_p.size)
-            m = self._map_p < n
-            field[self._map_p[m]] = bs
-            coords[self._map_p[m]] = Xq[ip[m]]
-            self._keys = (field, coords)
-        return self._keys
-
-    def save_checkpoint(self, group):
-        """Write u_n (and p_n) of the owned dofs, keyed by (field, coordinates):
-        gather-free and independent of the partition. In parallel each process
-        writes to the group it is given (per-process files with serial h5py);
-        :meth:`load_checkpoint` accepts all those groups and matches by key."""
-        field, coords = self._dof_keys()
-        g = group.require_group("fluid")
-        for name, data in (("field", field), ("coords", coords),
-                           ("values", self.x_n.getArray().copy())):
-            if name in g:
-                del g[name]
-            g.create_dataset(name, data=data)
-        g.attrs["dt"] = self.dt
-        g.attrs["mode"] = self.mode
-
-    def load_checkpoint(self, group):
-        """Read a state written by :meth:`save_checkpoint` from one group or a
-        list of groups (one per process of the writing run)."""
-        groups = group if isinstance(group, (list, tuple)) else [group]
-        fields, coords, values = [], [], []
-        for gr in groups:
-            g = gr["fluid"]
-            fields.append(g["field"][...])
-            coords.append(g["coords"][...])
-            values.append(g["values"][...])
-        fields, coords, values = map(np.concatenate, (fields, coords, values))
-        my_field, my_coords = self._dof_keys()
-        arr = self.x_n.getArray()
-        scale = max(1.0, float(np.abs(coords).max(initial=0.0)))
-        for k in np.unique(my_field):
-            sel = fields == k
-            tree = cKDTree(coords[sel])
-            mine = np.flatnonzero(my_field == k)
-            dist, idx = tree.query(my_coords[mine])
-            if mine.size and dist.max() > 1e-10 * scale:
-                raise ValueError("fluid: checkpoint does not match this mesh "
-                                 f"(dof distance {dist.max():.3e} m)")
-            arr[mine] = values[sel][idx]
-        self.x_n.setArray(arr)
+    def checkpoint_functions(self) -> dict:
+        """The previous-step state (u_n, p_n) (format and loading: base)."""
+        return {"previous": self.previous}
 
 
 def _unroll(block_dofs, bs):

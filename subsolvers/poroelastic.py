@@ -561,64 +561,10 @@ class PoroelasticSolver(Subsolver):
         return q
 
     # --------------------------------------------------------- checkpoint
-    def _dof_labels(self):
-        """Owned W dofs: (local index, label, coordinates); label = displacement
-        component 0..gdim-1, gdim for p, gdim+1 for phi."""
-        nW = self.W.dofmap.index_map.size_local
-        gdim = self.mesh.geometry.dim
-        idx, lab, xyz = [], [], []
-        for k, (V, m) in enumerate(((self.V_d, self.map_d), (self.V_p, self.map_p),
-                                    (self.V_phi, self.map_phi))):
-            bs = V.dofmap.index_map_bs
-            X = V.tabulate_dof_coordinates()
-            nb = X.shape[0]
-            for comp in range(bs):
-                loc = m[np.arange(nb) * bs + comp]
-                keep = loc < nW
-                idx.append(loc[keep])
-                lab.append(np.full(int(keep.sum()), comp if k == 0 else gdim + k - 1))
-                xyz.append(X[keep])
-        return np.concatenate(idx), np.concatenate(lab), np.concatenate(xyz)
+    def checkpoint_functions(self) -> dict:
+        """The previous-step state (d_n, p_n, phi_n) (format and loading: base)."""
+        return {"previous": self.previous}
 
-    def save_checkpoint(self, group):
-        """Write the previous-step state (d_n, p_n, phi_n) into an h5py group.
-
-        Collective; the data are gathered to rank 0, which alone writes
-        (``group`` may be None on the other ranks). Values are stored with
-        their dof coordinates, so a checkpoint loads on any process count."""
-        idx, lab, xyz = self._dof_labels()
-        vals = self.previous.x.array[idx]
-        parts = self.comm.gather((lab, xyz, vals), root=0)
-        if self.comm.rank == 0:
-            lab = np.concatenate([p_[0] for p_ in parts])
-            xyz = np.concatenate([p_[1] for p_ in parts])
-            vals = np.concatenate([p_[2] for p_ in parts])
-            for key, arr in (("label", lab), ("coordinates", xyz), ("values", vals)):
-                if key in group:
-                    del group[key]
-                group.create_dataset(key, data=arr)
-            group.attrs["mode"] = self.mode
-            group.attrs["dt"] = self.dt
-
-    def load_checkpoint(self, group):
-        """Read a state written by :meth:`save_checkpoint` into d_n, p_n, phi_n
-        (and the current solution). Collective; rank 0 reads."""
-        from scipy.spatial import cKDTree
-        data = None
-        if self.comm.rank == 0:
-            data = (np.asarray(group["label"]), np.asarray(group["coordinates"]),
-                    np.asarray(group["values"]))
-        lab_s, xyz_s, vals_s = self.comm.bcast(data, root=0)
-        idx, lab, xyz = self._dof_labels()
-        scale = max(float(np.abs(xyz_s).max()), 1e-300) if xyz_s.size else 1.0
-        for label in np.unique(lab):
-            sel_s = lab_s == label
-            sel = lab == label
-            tree = cKDTree(xyz_s[sel_s])
-            dist, j = tree.query(xyz[sel])
-            if dist.size and dist.max() > 1e-10 * scale:
-                raise ValueError("poroelastic checkpoint does not match this mesh "
-                                 f"(dof distance {dist.max():.3e})")
-            self.previous.x.array[idx[sel]] = vals_s[sel_s][j]
-        self.previous.x.scatter_forward()
+    def _after_checkpoint_load(self):
+        # the loaded state is the accepted one: the current solution is x_n
         self.solution.x.array[:] = self.previous.x.array
