@@ -100,26 +100,42 @@ class FieldWriter:
             f.close()
 
 
+def _panel(key: str):
+    """(panel title, factor to its unit) of a recorded quantity, or None."""
+    if key.endswith("_ml_per_s"):
+        return "flow rate [mL/s]", 1.0
+    if "flow_rate" in key:
+        return "flow rate [mL/s]", 1e6
+    if "pressure" in key or key.endswith(".icp"):
+        return "pressure [Pa]", 1.0
+    if "displacement" in key:
+        return "displacement [mm]", 1e3
+    if "volume_change" in key:
+        return "volume change [mL]", 1e6
+    if key == "iterations":
+        return "coupling iterations", 1.0
+    return None
+
+
 def plot_quantities(csv_path: Path, png_path: Path, title: str = ""):
-    """One panel per group of quantities against time (rank 0 only)."""
+    """The recorded quantities against time, one panel per physical kind."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     q = read_quantities(csv_path) if Path(csv_path).exists() else {}
     if not q or len(q["time"]) < 2:
         return None
-    groups = {}
+    panels = {}
     for k in q:
-        if k in ("time", "step"):
-            continue
-        groups.setdefault(k.split(".")[0], []).append(k)
-    n = len(groups)
-    fig, axes = plt.subplots(n, 1, figsize=(8, 2.3 * n), sharex=True, squeeze=False)
-    for ax, (g, keys) in zip(axes[:, 0], groups.items()):
-        for k in keys[:8]:
-            ax.plot(q["time"], q[k], label=k.split(".", 1)[-1])
-        ax.set_ylabel(g)
-        ax.legend(fontsize=7, loc="best")
+        where = _panel(k)
+        if where is not None:
+            panels.setdefault(where[0], []).append((k, where[1]))
+    fig, axes = plt.subplots(len(panels), 1, figsize=(8, 2.4 * len(panels)), sharex=True, squeeze=False)
+    for ax, (name, keys) in zip(axes[:, 0], panels.items()):
+        for k, factor in keys[:10]:
+            ax.plot(q["time"], q[k] * factor, label=k)
+        ax.set_ylabel(name, fontsize=8)
+        ax.legend(fontsize=6, loc="best", ncol=2)
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("time [s]")
     if title:
