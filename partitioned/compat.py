@@ -51,6 +51,45 @@ def function_space(mesh, elem_or_spec):
     return dolfinx.fem.functionspace(mesh, elem_or_spec)
 
 
+def _dof_table(dofmap) -> np.ndarray:
+    """Cell -> dofs (blocks) of a dofmap as a (num_cells, dofs_per_cell) array."""
+    table = dofmap.list
+    if isinstance(table, np.ndarray):
+        return table
+    return table.array.reshape(-1, dofmap.dof_layout.num_dofs)
+
+
+def collapse(W_sub):
+    """``W.sub(i).collapse()``: (a space of the sub-element, and for each of
+    its unrolled dofs the dof of W). On 0.5.2 it is rebuilt cell by cell:
+    that release's collapse corrupts the heap on submeshes under MPI
+    (measured: malloc aborts on rank 1 at the second collapse). Such
+    submeshes also carry ghost dofs that no local cell uses: their entries
+    are -1 here, so read sub-field values with :func:`sub_values`."""
+    if not LEGACY:
+        V, dofs = W_sub.collapse()
+        return V, np.asarray(dofs, dtype=np.int32)
+    V = dolfinx.fem.FunctionSpace(W_sub.mesh, W_sub.ufl_element())
+    bs = V.dofmap.index_map_bs
+    im = V.dofmap.index_map
+    dofs = np.full((im.size_local + im.num_ghosts) * bs, -1, dtype=np.int32)
+    blocks = _dof_table(V.dofmap).ravel()
+    for k in range(bs):
+        component = W_sub.sub(k) if bs > 1 else W_sub
+        dofs[blocks * bs + k] = _dof_table(component.dofmap).ravel()
+    return V, dofs
+
+
+def sub_values(source, dofs, target):
+    """Copy a sub-field of ``source`` (a Function on W) into ``target`` (a
+    Function on the collapsed space) through the map of :func:`collapse`;
+    ghosts, including those no local cell uses, come from their owners."""
+    valid = dofs >= 0
+    target.x.array[valid] = source.x.array[dofs[valid]]
+    target.x.scatter_forward()
+    return target
+
+
 def interpolation_points(V):
     pts = V.element.interpolation_points
     return pts() if callable(pts) else pts

@@ -187,7 +187,7 @@ class Subsolver:
             parts = [(W, np.arange(n_owned, dtype=np.int64))]
         else:
             parts = [(V, np.asarray(m, dtype=np.int64))
-                     for V, m in (W.sub(k).collapse() for k in range(W.num_sub_spaces))]
+                     for V, m in (compat.collapse(W.sub(k)) for k in range(W.num_sub_spaces))]
         local, labels, coords = [], [], []
         for k, (V, parent) in enumerate(parts):
             bs = V.dofmap.index_map_bs
@@ -336,9 +336,8 @@ class Subsolver:
         names = getattr(self, "field_names", [f"{self.name}_{i}" for i in range(n)])
         out = []
         for i, name in enumerate(names):
-            f = self.solution.sub(i).collapse()
-            f.name = name
-            out.append(f)
+            V, dofs = compat.collapse(self.solution.function_space.sub(i))
+            out.append(compat.sub_values(self.solution, dofs, dolfinx.fem.Function(V, name=name)))
         return out
 
     def output_values(self) -> dict:

@@ -193,8 +193,8 @@ class FluidSolver(Subsolver):
         P2 = compat.element(mesh, "Lagrange", 2, (gdim,))
         P1 = compat.element(mesh, "Lagrange", 1)
         self.W = W = compat.function_space(mesh, compat.mixed_element([P2, P1]))
-        self.V_aux, self._map_u = W.sub(0).collapse()
-        self.Q_aux, self._map_p = W.sub(1).collapse()
+        self.V_aux, self._map_u = compat.collapse(W.sub(0))
+        self.Q_aux, self._map_p = compat.collapse(W.sub(1))
         self._map_u = np.asarray(self._map_u, dtype=np.int32)
         self._map_p = np.asarray(self._map_p, dtype=np.int32)
         self.solution = dolfinx.fem.Function(W, name="fluid")
@@ -343,7 +343,8 @@ class FluidSolver(Subsolver):
             # K: the fluid rows without the Gamma^d condition (other conditions kept)
             self.K = assemble_matrix(a, [self._bc_other])
             inv = np.full(self._n_owned + W.dofmap.index_map.num_ghosts, -1, dtype=np.int64)
-            inv[self._map_u] = np.arange(self._map_u.size)
+            mapped = self._map_u >= 0   # -1: ghosts no local cell uses (compat.collapse)
+            inv[self._map_u[mapped]] = np.flatnonzero(mapped)
             aux = inv[dura_dofs]
             P = self._extraction(aux)                    # W <- V_aux, 1 at (Gamma^d dof, aux dof)
             B_d = self.K.matMult(P)
@@ -434,7 +435,7 @@ class FluidSolver(Subsolver):
         """0/1 AIJ matrix W <- V_aux: P[W dof of aux dof i, i] = 1 on owned W rows."""
         aux_dofs = np.unique(np.asarray(aux_dofs, dtype=np.int64))
         wdofs = self._map_u[aux_dofs]
-        keep = wdofs < self._n_owned
+        keep = (wdofs >= 0) & (wdofs < self._n_owned)  # -1: unused ghosts (compat.collapse)
         wdofs, aux_dofs = wdofs[keep], aux_dofs[keep]
         Vb = self.V_aux.dofmap.index_map_bs
         nV = self.V_aux.dofmap.index_map.size_local * Vb
@@ -579,7 +580,7 @@ class FluidSolver(Subsolver):
         g = dolfinx.fem.Function(self.V_aux)
         g.interpolate(f)
         mp = self._map_u
-        owned = mp < self._n_owned
+        owned = (mp >= 0) & (mp < self._n_owned)
         self.previous.x.array[mp[owned]] = g.x.array[owned]
         self.previous.x.scatter_forward()
 

@@ -214,9 +214,9 @@ class PoroelasticSolver(Subsolver):
         P2 = compat.element(mesh, "Lagrange", 2, (gdim,))
         P1 = compat.element(mesh, "Lagrange", 1)
         self.W = W = compat.function_space(mesh, compat.mixed_element([P2, P1, P1]))
-        self.V_d, self.map_d = W.sub(0).collapse()
-        self.V_p, self.map_p = W.sub(1).collapse()
-        self.V_phi, self.map_phi = W.sub(2).collapse()
+        self.V_d, self.map_d = compat.collapse(W.sub(0))
+        self.V_p, self.map_p = compat.collapse(W.sub(1))
+        self.V_phi, self.map_phi = compat.collapse(W.sub(2))
         self.map_d = np.asarray(self.map_d, dtype=np.int32)
         self.map_p = np.asarray(self.map_p, dtype=np.int32)
         self.map_phi = np.asarray(self.map_phi, dtype=np.int32)
@@ -351,7 +351,7 @@ class PoroelasticSolver(Subsolver):
 
     # ------------------------------------------------------------ helpers
     def _zero_bc(self, Wsub, facets):
-        Vc, _ = Wsub.collapse()
+        Vc, _ = compat.collapse(Wsub)
         dofs = dolfinx.fem.locate_dofs_topological((Wsub, Vc), self.mesh.topology.dim - 1,
                                                    np.asarray(facets, dtype=np.int32))
         zero = dolfinx.fem.Function(Vc)
@@ -438,9 +438,7 @@ class PoroelasticSolver(Subsolver):
         f = getattr(self, which)
         out = []
         for V, m in ((self.V_d, self.map_d), (self.V_p, self.map_p), (self.V_phi, self.map_phi)):
-            g = dolfinx.fem.Function(V)
-            g.x.array[:] = f.x.array[m]
-            out.append(g)
+            out.append(compat.sub_values(f, m, dolfinx.fem.Function(V)))
         return tuple(out)
 
     # --------------------------------------------------------------- QoIs
@@ -546,13 +544,14 @@ class PoroelasticSolver(Subsolver):
             q["icp"] = q["mean_pressure_parenchyma"]
         q["tissue_volume_change"] = self.c.revolution * self._scalar(self._div_form)
         gdim = self.mesh.geometry.dim
-        dvals = self.solution.x.array[self.map_d].reshape(-1, gdim)
+        n_owned = self.V_d.dofmap.index_map.size_local * gdim
+        dvals = self.solution.x.array[self.map_d[:n_owned]].reshape(-1, gdim)
         local = float(np.sqrt((dvals ** 2).sum(axis=1)).max()) if dvals.size else 0.0
         q["max_displacement"] = self.comm.allreduce(local, op=MPI.MAX)
         for level, (num, den) in self._levels.items():
             q[f"displacement_{level}"] = self._scalar(num) / self._scalar(den)
         if self._samples:
-            self._d_work.x.array[:] = self.solution.x.array[self.map_d]
+            compat.sub_values(self.solution, self.map_d, self._d_work)
             for level, (pts, cells, w) in self._samples.items():
                 vals = self._d_work.eval(pts, cells)[:, 1] if len(cells) else np.zeros(0)
                 num = self.comm.allreduce(float(np.dot(w, vals)), op=MPI.SUM)
