@@ -40,8 +40,8 @@ SCENES = {
     "box_planar": ("configs/fluid_porous_box.toml", []),
     "segment_axisymmetric": ("configs/spinal_segment.toml", ["geometry.refinement=-1"]),
     "segment_3d": ("configs/spinal_segment_3d.toml", [
-        "geometry.refinement=0", "geometry.dimensions.length=0.03", "geometry.dimensions.cord_gap=0.005",
-        "geometry.dimensions.h=0.002"]),
+        "geometry.refinement=0", "geometry.dimensions.length=0.02", "geometry.dimensions.cord_gap=0.004",
+        "geometry.dimensions.h=0.0025"]),
     "cns_injection_valve_open": ("configs/cns_injection.toml", [
         # the dura's added mass (at small dt) and the brain's undrained modes
         # (at large dt) both grow on the full CNS: a stiffer dura and a more
