@@ -27,23 +27,21 @@ class Reducer:
         self.size = 1 if comm is None else comm.Get_size()
         self.rank = 0 if comm is None else comm.Get_rank()
 
-    def sum(self, local) -> np.ndarray:
-        """Element-wise global sum of a float array (same shape on every rank)."""
-        local = np.ascontiguousarray(local, dtype=np.float64)
+    def _allreduce(self, local, dtype, op) -> np.ndarray:
+        local = np.ascontiguousarray(local, dtype=dtype)
         if self.size == 1 or local.size == 0:
             return local.copy()
         out = np.empty_like(local)
-        self.comm.Allreduce(local, out, op=_MPI.SUM)
+        self.comm.Allreduce(local, out, op=op)
         return out
+
+    def sum(self, local) -> np.ndarray:
+        """Element-wise global sum of a float array (same shape on every rank)."""
+        return self._allreduce(local, np.float64, _MPI.SUM)
 
     def max_int(self, local) -> np.ndarray:
         """Element-wise global maximum of an int array (used for flags)."""
-        local = np.ascontiguousarray(local, dtype=np.int64)
-        if self.size == 1 or local.size == 0:
-            return local.copy()
-        out = np.empty_like(local)
-        self.comm.Allreduce(local, out, op=_MPI.MAX)
-        return out
+        return self._allreduce(local, np.int64, _MPI.MAX)
 
     def dot(self, a, b) -> float:
         return float(self.sum(np.array([np.dot(a, b)]))[0])

@@ -27,12 +27,15 @@ CARDIAC_PERIOD = 1.0  # s
 BLOOD_INFLOW_PEAK_ML = 8.414  # mL/s, max of the series (at t = 0.164 s; tests/test_drivers.py)
 
 
+def _phases(t, period):
+    """(i omega t for every mode i, i omega) with omega = 2 pi / period."""
+    iw = np.arange(1, 11) * 2.0 * np.pi / period
+    return np.multiply.outer(np.asarray(t, dtype=float), iw), iw
+
+
 def blood_inflow_ml(t, period: float = CARDIAC_PERIOD):
     """Net blood inflow rate Q^blood(t) [mL/s]."""
-    t = np.asarray(t, dtype=float)
-    w = 2.0 * np.pi / period
-    i = np.arange(1, 11)
-    phase = np.multiply.outer(t, i) * w
+    phase, _ = _phases(t, period)
     a, b = BLOOD_INFLOW_COEFFICIENTS.T
     return np.cos(phase) @ a + np.sin(phase) @ b
 
@@ -44,9 +47,6 @@ def blood_inflow(t, period: float = CARDIAC_PERIOD):
 
 def cumulative_blood_inflow_ml(t, period: float = CARDIAC_PERIOD):
     """Exact integral of Q^blood from 0 to t [mL]."""
-    t = np.asarray(t, dtype=float)
-    w = 2.0 * np.pi / period
-    i = np.arange(1, 11)
-    phase = np.multiply.outer(t, i) * w
+    phase, iw = _phases(t, period)
     a, b = BLOOD_INFLOW_COEFFICIENTS.T
-    return np.sin(phase) @ (a / (i * w)) + (1.0 - np.cos(phase)) @ (b / (i * w))
+    return np.sin(phase) @ (a / iw) + (1.0 - np.cos(phase)) @ (b / iw)
