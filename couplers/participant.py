@@ -1,7 +1,7 @@
 """A coupling participant: a subsolver seen as a map from read data to written data."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Optional
 
 import numpy as np

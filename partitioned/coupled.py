@@ -23,9 +23,9 @@ import time as _time
 from dataclasses import dataclass
 
 import numpy as np
-from mpi4py import MPI
 from petsc4py import PETSc
 
+from couplers import Participant
 from partitioned import compat
 from partitioned import parameters as P
 from partitioned.interface import Transfer
@@ -169,7 +169,6 @@ class MonolithicSolver:
         self._offsets = np.concatenate([[0], np.cumsum(sizes)])
 
     def _operator(self, valve_open: bool):
-        subs = self.problem.subsolvers
         rows = []
         for i in self.names:
             row = []
@@ -270,10 +269,8 @@ class PartitionedSolver:
     def __init__(self, problem: CoupledProblem, scheme_factory):
         self.problem = problem
         self.time = 0.0
-        subs = problem.subsolvers
         participants = []
-        from couplers import Participant
-        for name, sub in subs.items():
+        for name in problem.subsolvers:
             reads = [l for l in problem.links if l.receiver == name]
             writes = [l for l in problem.links if l.sender == name]
             read_fields = [l.field for l in reads]

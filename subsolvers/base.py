@@ -24,7 +24,6 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-import ufl
 from mpi4py import MPI
 from petsc4py import PETSc
 

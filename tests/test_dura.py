@@ -14,7 +14,6 @@ import sys
 
 import numpy as np
 import pytest
-import ufl
 from petsc4py import PETSc
 
 import dolfinx

@@ -84,7 +84,6 @@ def mesh_report(bundle) -> dict:
     ci, cvals = np.asarray(ct.indices), np.asarray(ct.values)
     keep = ci < ncl
     ci, cvals = ci[keep], cvals[keep]
-    inv_c = {v: k for k, v in tags.CELL.items()}
     cells = {}
     for name, val in tags.CELL.items():
         sel = ci[cvals == val]
@@ -147,7 +146,7 @@ def _cns_derived(rep, ext, mode):
            "spinal_sas_volume": reg["spinal_sas"]["volume"],
            "csf_volume": reg["fluid"]["volume"]}
     if "rigid_wall" in ext and "sigma_cranial" in ext:
-        (rlo, rhi), (slo, shi) = ext["rigid_wall"], ext["sigma_cranial"]
+        rhi, shi = ext["rigid_wall"][1], ext["sigma_cranial"][1]
         zi = 2 if mode == "3d" else 1
         out["sas_thickness_vertex"] = float(rhi[zi] - shi[zi])
         out["sas_thickness_lateral"] = float(rhi[0] - shi[0])
