@@ -18,7 +18,7 @@ from partitioned.verify import write_table
 
 SCENES = {
     "cns axisymmetric (default)": ("configs/cns.toml", []),
-    "3D spinal segment": ("configs/spinal_segment_3d.toml", ["geometry.refinement=0"]),
+    "3D spinal segment (small)": ("configs/spinal_segment_3d.toml", ["geometry.refinement=-1"]),
 }
 
 
