@@ -75,10 +75,14 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
     info = {"scene": cfg["scene"]["name"], "solver": cfg["solver"]["kind"],
             "steps planned": len(times), "build and factorisation [s]": t_build}
     iterations, status, t_loop = [], "completed", _time.perf_counter()
+    participant_time = {}
     try:
         for k, t in enumerate(times):
-            its = solver.step(k, t).iterations
+            report = solver.step(k, t)
+            its = report.iterations
             iterations.append(its)
+            for name, seconds in getattr(report, "wall_time", {}).items():
+                participant_time[name] = participant_time.get(name, 0.0) + seconds
             problem.advance(t)
             recorder.record({"time": t, "step": k, "iterations": its,
                              **select_quantities(problem.quantities(t), cfg["output"]["quantities"])})
@@ -97,6 +101,8 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
                          "time loop [s]": _time.perf_counter() - t_loop,
                          "mean iterations per step": (sum(iterations) / len(iterations)) if iterations else math.nan,
                          "max iterations per step": max(iterations) if iterations else 0})
+            if participant_time:
+                info["wall time per participant [s]"] = participant_time
             png = plot_quantities(recorder.path, outdir / "quantities.png", cfg["scene"]["name"])
             if png is not None:
                 info["figure"] = str(png.name)
