@@ -120,14 +120,18 @@ def relative_difference(run: RunRecord, ref: RunRecord, comm=MPI.COMM_WORLD) -> 
     return out
 
 
-def quantity_difference(run: RunRecord, ref: RunRecord) -> float:
-    """max over steps and quantities of |q - q_ref| / max_t |q_ref|."""
-    worst = 0.0
+def quantity_difference(run: RunRecord, ref: RunRecord) -> tuple[float, str]:
+    """(max over steps and quantities of |q - q_ref| / max_t |q_ref|, the
+    quantity where it occurs): a quantity that is itself at round-off level
+    (a tissue volume change of 1e-20 m^3, say) shows up here by name."""
+    worst, where = 0.0, ""
     for key in ref.quantities[0]:
         scale = max(abs(q[key]) for q in ref.quantities) or 1.0
         for a, b in zip(run.quantities, ref.quantities):
-            worst = max(worst, abs(a[key] - b[key]) / scale)
-    return worst
+            d = abs(a[key] - b[key]) / scale
+            if d > worst:
+                worst, where = d, key
+    return worst, where
 
 
 DEFAULT_VARIANTS = [
@@ -171,7 +175,8 @@ def _row(run: RunRecord, ref: RunRecord) -> dict:
            "wall_time_s": run.wall_time}
     row.update({f"time_{p}_s": w for p, w in run.participant_time.items()})
     row.update({f"error_{n}": d for n, d in diff.items()})
-    row["error_quantities"] = quantity_difference(run, ref) if ok else float("nan")
+    row["error_quantities"], row["worst_quantity"] = (quantity_difference(run, ref) if ok
+                                                      else (float("nan"), ""))
     row["status"] = run.error or "ok"
     return row
 
