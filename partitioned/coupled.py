@@ -106,6 +106,7 @@ class CoupledProblem:
     def __init__(self, subsolvers: dict, valve: AbsorptionValve | None = None):
         self.subsolvers = dict(subsolvers)
         self.valve = valve
+        self.time = 0.0  # end of the last accepted step [s]
         self.links = []
         for field, snd, out, rcv, inp, f_snd, f_rcv in LINKS:
             if snd in self.subsolvers and rcv in self.subsolvers:
