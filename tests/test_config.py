@@ -105,3 +105,13 @@ def test_cli_reports_config_errors_without_a_traceback(tmp_path, capsys):
     assert main(["check", str(bad)]) == 2
     assert "time.dt = -1.0 s must be > 0" in capsys.readouterr().err
     assert main(["check", str(tmp_path / "missing.toml")]) == 2
+
+
+def test_mesh_command_writes_mesh_picture_and_report(tmp_path, capsys):
+    cfg = tmp_path / "segment.toml"
+    cfg.write_text('[geometry]\ngenerator = "spinal_canal"\nrefinement = -1\n')
+    assert main(["mesh", str(cfg), "--output", str(tmp_path / "mesh")]) == 0
+    out = capsys.readouterr().out
+    assert "spinal_sas" in out and "sigma_spinal" in out and "dura" in out
+    for f in ("mesh.xdmf", "mesh.png", "report.txt", "report.json"):
+        assert (tmp_path / "mesh" / f).exists(), f
