@@ -36,12 +36,9 @@ def make_scheme_factory(cfg: dict, log_path: Path | None):
                            on_max_iterations=sol["on_max_iterations"],
                            divergence_factor=sol["divergence_factor"])
         log = IterationLog(log_path) if log_path is not None else None
-        order = None
-        if sol["scheme"] == "serial":
-            names = [p.name for p in participants]
-            order = [[names[0]], names[1:]]
+        # serial: the first participant (the fluid) alone, then all others
         return CouplingScheme(participants, kind=sol["scheme"], acceleration=make_acceleration(acc_cfg),
-                              convergence=conv, log=log, initial=initial, order=order)
+                              convergence=conv, log=log, initial=initial)
     return factory
 
 
@@ -64,6 +61,10 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
     comm = MPI.COMM_WORLD
     outdir = Path(cfg["output"]["directory"])
     outdir.mkdir(parents=True, exist_ok=True)
+    if comm.rank == 0:  # a new run starts new logs (the coupler's log appends)
+        for stale in ("coupling.csv", "coupling_steps.csv"):
+            (outdir / stale).unlink(missing_ok=True)
+    comm.barrier()
     t_build = _time.perf_counter()
     problem = build_problem(cfg, scene, bundle)
     solver = make_solver(cfg, problem, outdir)
@@ -73,7 +74,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
     times = steps_of(cfg)
     bar = _progress(len(times), progress and comm.rank == 0)
     info = {"scene": cfg["scene"]["name"], "solver": cfg["solver"]["kind"],
-            "steps planned": len(times), "build and factorisation [s]": t_build}
+            "steps planned": len(times), "build: mesh, subsolvers, assembly [s]": t_build}
     iterations, status, t_loop = [], "completed", _time.perf_counter()
     participant_time = {}
     try:
