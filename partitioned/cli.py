@@ -28,10 +28,9 @@ def cmd_check(args) -> int:
 
 def _mesh(cfg, outdir: Path | None):
     from mpi4py import MPI
-    from partitioned.geometry import build_mesh, format_report, mesh_report, write_mesh_outputs
-    geo = cfg["geometry"]
-    bundle = build_mesh(geo["generator"], geo["mode"], geo["dimensions"], geo["refinement"],
-                        geo["mesh_size"], geo["options"])
+    from partitioned.build import build_mesh_of
+    from partitioned.geometry import format_report, mesh_report, write_mesh_outputs
+    bundle = build_mesh_of(cfg)
     report = mesh_report(bundle)
     if outdir is not None:
         write_mesh_outputs(bundle, outdir)
@@ -50,8 +49,10 @@ def cmd_mesh(args) -> int:
 
 
 def cmd_run(args) -> int:
+    from mpi4py import MPI
     cfg, scene = _load(args)
-    print(scene.describe())
+    if MPI.COMM_WORLD.rank == 0:
+        print(scene.describe())
     outdir = Path(cfg["output"]["directory"])
     bundle = _mesh(cfg, outdir / "mesh")
     from partitioned import timeloop
