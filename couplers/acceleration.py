@@ -35,7 +35,7 @@ from .qr import DistributedQR
 #: scale used for a field that is exactly zero and has a zero tolerance
 _TINY = 1e-300
 
-_SCALINGS = ("residual", "value", "none")
+_SCALINGS = ("residual", "value", "frozen", "none")
 
 
 class Acceleration:
@@ -88,8 +88,9 @@ class Acceleration:
     def observe(self, x, xt, r):
         """Record the iterate ``x``, the participants' output ``x̃`` and ``r``."""
         self._rescaled = False
-        if self._iteration == 0:
+        if self._iteration == 0 and not (self.scaling == "frozen" and self.scales):
             self._set_scales(xt, r)
+            self._rescaled = True
         elif self._floored:
             self._rescaled = self._raise_floored_scales(xt, r)
         self._x, self._xt, self._r = x, xt, r
@@ -112,7 +113,7 @@ class Acceleration:
     # -------------------------------------------------------------- scaling
     def _bases_and_floors(self, xt, r):
         nr, nxt = self.layout.field_norms_many([r, xt], self.reducer)
-        base = nr if self.scaling == "residual" else nxt
+        base = nxt if self.scaling == "value" else nr
         floors = {}
         for f in self.layout.fields:
             floors[f] = _TINY
@@ -127,7 +128,7 @@ class Acceleration:
         if self.scaling == "none":
             self.scales = {f: 1.0 for f in lay.fields}
         else:
-            base, floors = self._bases_and_floors(xt, r)
+            base, floors = self._bases_and_floors(xt, r)  # "frozen": residual, once
             self.scales = {f: max(base[f], floors[f]) for f in lay.fields}
             # a field fed only by others is still zero at the first iteration
             # of the very first step: its scale waits for its first real value
@@ -152,13 +153,18 @@ class Acceleration:
     # ---------------------------------------------------------------- state
     def state_dict(self) -> dict:
         """Everything needed to continue bit-identically (call between steps)."""
-        return {"type": self.type_name, "steps_begun": self._steps_begun}
+        return {"type": self.type_name, "steps_begun": self._steps_begun,
+                "scales": dict(self.scales), "floored": sorted(self._floored)}
 
     def load_state_dict(self, d: dict):
         if d.get("type") != self.type_name:
             raise ValueError(f"state of a {d.get('type')!r} acceleration "
                              f"loaded into {self.type_name!r}")
         self._steps_begun = int(d["steps_begun"])
+        self.scales = dict(d.get("scales", {}))
+        self._floored = set(d.get("floored", ()))
+        if self.scales and self.layout is not None:
+            self._inv_scale = 1.0 / self.layout.expand(self.scales)
 
 
 class ConstantRelaxation(Acceleration):
@@ -338,7 +344,15 @@ class BaseQNAcceleration(Acceleration):
     def begin_step(self):
         super().begin_step()
         step = self._steps_begun - 1
-        self._cols = [c for c in self._cols if c["step"] >= step - self.reuse]
+        if self.scaling == "frozen":
+            # the scaled model stays valid: drop expired columns from the QR
+            # instead of rebuilding it (the cost that grows with the columns)
+            for k in reversed(range(len(self._cols))):
+                if self._cols[k]["step"] < step - self.reuse:
+                    self._qr.delete(k)
+                    del self._cols[k]
+        else:
+            self._cols = [c for c in self._cols if c["step"] >= step - self.reuse]
         self._prev_r = self._prev_xt = None
 
     def observe(self, x, xt, r):
@@ -346,7 +360,7 @@ class BaseQNAcceleration(Acceleration):
         super().observe(x, xt, r)
         self._it_filtered = 0
         self._it_dropped = 0
-        if first or self._rescaled:
+        if self._rescaled:
             self._rebuild()     # new scaling of this step (or of a late field)
         if not first:
             col = {"v": r - self._prev_r, "w": xt - self._prev_xt,
@@ -388,6 +402,8 @@ class BaseQNAcceleration(Acceleration):
                         "serial": c["serial"]} for c in self._cols],
                  serial=self._serial, total_filtered=self.total_filtered,
                  total_dropped=self.total_dropped)
+        if self.scaling == "frozen":  # the factors themselves: rebuilding rounds differently
+            d.update(Q=self._qr.Q.copy(), R=self._qr.R.copy())
         return d
 
     def load_state_dict(self, d):
@@ -402,7 +418,9 @@ class BaseQNAcceleration(Acceleration):
         self._serial = int(d["serial"])
         self.total_filtered = int(d["total_filtered"])
         self.total_dropped = int(d["total_dropped"])
-        # Q, R are rebuilt from the columns at the next step's first iteration
+        if "Q" in d:   # frozen scaling: the model continues as it was
+            self._qr.Q, self._qr.R = np.array(d["Q"]), np.array(d["R"])
+        # otherwise Q, R are rebuilt at the next step's first iteration (new scales)
 
 
 class IQNILS(BaseQNAcceleration):

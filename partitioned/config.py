@@ -168,8 +168,10 @@ ACCELERATION_SCHEMA: dict[str, Key] = {
     "filter": Key((str,), "QR2", "IQN-ILS: filter of nearly dependent columns",
                   choices=("QR1", "QR2", "none")),
     "filter_threshold": Key(NUMBER, 1e-2, "IQN-ILS: filter threshold (relative)", check=_positive),
-    "scaling": Key((str,), "residual", "IQN-ILS: per-field scaling of the interface vector",
-                   choices=("residual", "value", "none")),
+    "scaling": Key((str,), "residual", "per-field scaling of the interface vector: by each step's "
+                   "first residual or value, or by the run's first residual kept for every step "
+                   "(frozen: the QN model is then never rebuilt)",
+                   choices=("residual", "value", "frozen", "none")),
 }
 ABSOLUTE_TOLERANCE_DEFAULTS = {"pressure": 1e-8, "velocity": 1e-14, "force": 1e-12,
                                "flow_rate": 1e-16}

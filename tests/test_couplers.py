@@ -249,11 +249,13 @@ def test_iqn_ils_finite_termination(kind, n):
     assert rep_c.iterations > 2 * rep.iterations
 
 
-def test_reuse_of_past_steps_reduces_iterations():
+@pytest.mark.parametrize("scaling", ["residual", "frozen"])
+def test_reuse_of_past_steps_reduces_iterations(scaling):
     system = random_system(SPEC3, SIZES3, SCALES3, strength=0.9, seed=7, time_varying=True)
     mean = {}
     for q in (0, 2):
-        sch = scheme_for(system, "serial", IQNILS(initial_omega=0.5, reuse=q, max_columns=60),
+        sch = scheme_for(system, "serial", IQNILS(initial_omega=0.5, reuse=q, max_columns=60,
+                                                  scaling=scaling),
                          conv=Convergence(1e-8, 0.0, max_iterations=200))
         its = [sch.advance(k, 0.2 * k).iterations for k in range(8)]
         mean[q] = np.mean(its[1:])
@@ -301,7 +303,8 @@ def test_near_zero_field_does_not_break_iqn(kind):
 
 @pytest.mark.parametrize("make", [lambda: Aitken(0.3, 1.5),
                                   lambda: IQNILS(0.3, reuse=2, max_columns=12, filter="QR1"),
-                                  lambda: IQNILS(0.3, reuse=1, filter="QR2")])
+                                  lambda: IQNILS(0.3, reuse=1, filter="QR2"),
+                                  lambda: IQNILS(0.3, reuse=2, max_columns=12, scaling="frozen")])
 @pytest.mark.parametrize("kind", ["serial", "parallel"])
 def test_restart_is_bit_identical(make, kind):
     system = random_system(SPEC3, SIZES3, SCALES3, strength=0.8, seed=17, time_varying=True)
