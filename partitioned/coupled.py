@@ -247,6 +247,9 @@ class MonolithicSolver:
             x = b.duplicate()
             solver.solve(b, x)
             self._scatter(x)
+            b.destroy()
+            x.destroy()
+            PETSc.garbage_cleanup(solver.A.getComm())  # see Subsolver.solve
             if valve is None:
                 return MonolithicStep(1)
             rate = valve.beta * (self.problem._absorption_pressure() - valve.threshold)

@@ -170,7 +170,12 @@ class Subsolver:
         solver.solve(b, x)
         self.solution.x.scatter_forward()
         b.destroy()
-        return self.output_values()
+        out = self.output_values()
+        # petsc4py (3.18+) only queues collected objects for destruction: without
+        # this, every coupling iteration's temporary Vecs stay allocated (24 GB
+        # after ~7000 iterations on the cns scene). Collective, like solve.
+        PETSc.garbage_cleanup(self.A.getComm())
+        return out
 
     # checkpoints -------------------------------------------------------------
     def _checkpoint_keys(self):
