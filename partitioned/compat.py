@@ -59,6 +59,9 @@ def _dof_table(dofmap) -> np.ndarray:
     return table.array.reshape(-1, dofmap.dof_layout.num_dofs)
 
 
+dof_table = _dof_table  # public: cell -> dofs of a dofmap, as a 2D array
+
+
 def collapse(W_sub):
     """``W.sub(i).collapse()``: (a space of the sub-element, and for each of
     its unrolled dofs the dof of W). On 0.5.2 it is rebuilt cell by cell:

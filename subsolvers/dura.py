@@ -351,6 +351,10 @@ class DuraSolver(Subsolver):
         self.d_n.x.array[:] = self.d.x.array
         self.u_n.x.array[:] = self.solution.x.array
 
+    def fields(self) -> list:
+        """For output: the velocity u [m/s] and displacement d [m], both on W."""
+        return [self.solution, self.d]
+
     def set_state(self, velocity=None, displacement=None):
         """Set the previous-step state (u_n, d_n) from callables x -> (gdim, N)
         or Functions of ``self.W``; the current u is set to u_n."""

@@ -119,6 +119,8 @@ class FluidSolver(Subsolver):
     """
 
     name = "fluid"
+    #: output names of the sub-fields of x = (u^f [m/s], p^f [Pa, deviation from p_0])
+    field_names = ("velocity", "pressure")
 
     def __init__(self, submesh: SubmeshData, mode: str, params: Mapping, dt: float,
                  terms: Mapping | None = None, petsc_options=None):

@@ -150,6 +150,8 @@ class PoroelasticSolver(Subsolver):
     """
 
     name = "poroelastic"
+    #: output names of the sub-fields of x = (d [m], p [Pa, deviation from p_0], phi [Pa])
+    field_names = ("displacement", "pore_pressure", "total_pressure")
 
     def __init__(self, submesh, mode: str, params: Mapping, dt: float,
                  terms: Mapping | None = None, petsc_options=None,
