@@ -50,13 +50,23 @@ def cmd_mesh(args) -> int:
 
 def cmd_run(args) -> int:
     from mpi4py import MPI
-    cfg, scene = _load(args)
+    from partitioned import checkpoint, timeloop
+    if args.resume is None and args.config is None:
+        raise ConfigError("give a CONFIG to run, or --resume DIR to continue a run")
+    if args.config is None:  # the checkpointed run's own config
+        raw = checkpoint.read_manifest(Path(args.resume))["config"]
+        cfg = load_config(raw=raw, overrides=args.overrides)
+        scene = Scene.from_config(cfg)
+    else:
+        cfg, scene = _load(args)
+    if args.resume is not None:
+        cfg["output"]["directory"] = str(args.resume)
+    outdir = Path(cfg["output"]["directory"])
+    timeloop.check_output_directory(outdir)   # before any meshing
     if MPI.COMM_WORLD.rank == 0:
         print(scene.describe())
-    outdir = Path(cfg["output"]["directory"])
     bundle = _mesh(cfg, outdir / "mesh")
-    from partitioned import timeloop
-    return timeloop.run(cfg, scene, bundle)
+    return timeloop.run(cfg, scene, bundle, resume=args.resume is not None)
 
 
 def cmd_compare(args) -> int:
@@ -98,8 +108,12 @@ def main(argv=None) -> int:
     _config_args(p)
     p.add_argument("--output", help="directory (default: <output.directory>/mesh)")
     p.set_defaults(func=cmd_mesh)
-    p = sub.add_parser("run", help="run a scene end to end")
-    _config_args(p)
+    p = sub.add_parser("run", help="run a scene end to end, or continue one (--resume)")
+    p.add_argument("config", nargs="?", help="scene configuration (TOML); with --resume: "
+                   "optional, checked against the checkpointed run's")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one configuration value (repeatable)")
+    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("compare", help="monolithic vs partitioned variants on one scene")
     _config_args(p)
@@ -120,6 +134,20 @@ def main(argv=None) -> int:
     except ConfigError as exc:
         print(f"partitioned: configuration error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # the summary already says where; no traceback
+        print("partitioned: interrupted (summary.md says at which step; --resume DIR continues)",
+              file=sys.stderr)
+        return 130
+    except Exception as exc:
+        from partitioned.checkpoint import CheckpointError
+        from partitioned.timeloop import OutputError
+        if isinstance(exc, CheckpointError):
+            print(f"partitioned: checkpoint error: {exc}", file=sys.stderr)
+            return 4
+        if isinstance(exc, OutputError):
+            print(f"partitioned: output error: {exc}", file=sys.stderr)
+            return 3
+        raise
 
 
 if __name__ == "__main__":

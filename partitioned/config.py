@@ -155,6 +155,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "field_interval": Key((int,), 0, "write fields every N steps (0: never)",
                               check=_non_negative),
         "quantities": Key((list,), list(QUANTITIES), "quantities of interest to record"),
+        "checkpoint_interval": Key((int,), 100, "write a checkpoint every N steps (0: only at "
+                                   "the end); `partitioned run --resume DIR` continues from it",
+                                   check=_non_negative),
     },
 }
 

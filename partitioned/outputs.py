@@ -5,6 +5,7 @@ values), and at the end (or on failure) PNG figures and a short summary."""
 from __future__ import annotations
 
 import csv
+import errno
 import json
 import math
 import os
@@ -205,8 +206,8 @@ class FieldWriter:
             pvtu = seg.with_name(f"{seg.stem}{entry['count']:06d}.pvtu")
             entry["count"] += 1
             if self.comm.rank == 0:
-                if not pvtu.exists():
-                    raise RuntimeError(f"VTK output: expected {pvtu} after writing t = {t} s")
+                if not pvtu.exists():  # VTKFile ignores failed writes (e.g. a full disk)
+                    raise OSError(errno.EIO, f"VTKFile wrote no {pvtu} for t = {t} s", str(pvtu))
                 entry["datasets"].append((t, pvtu.relative_to(entry["index"].parent).as_posix()))
                 _write_pvd(entry["index"], entry["datasets"])
 
@@ -289,6 +290,9 @@ def write_summary(outdir: Path, info: dict):
         if isinstance(v, dict):
             lines.append(f"* **{k}**:")
             lines += [f"  * {kk}: {_fmt(vv)}" for kk, vv in v.items()]
+        elif isinstance(v, list) and v and all(isinstance(e, dict) for e in v):
+            lines.append(f"* **{k}**:")
+            lines += ["  * " + ", ".join(f"{kk}: {_fmt(vv)}" for kk, vv in e.items()) for e in v]
         else:
             lines.append(f"* **{k}**: {_fmt(v)}")
     (outdir / "summary.md").write_text("\n".join(lines) + "\n")

@@ -3,25 +3,47 @@
 Each step: solve (one back-substitution for the monolithic system, or the
 coupling iterations of the partitioned scheme), accept the state, record the
 quantities of interest and the coupling log (both flushed to disk at once),
-write fields every ``output.field_interval`` steps. On any failure the
-summary is still written and everything recorded so far stays on disk.
+write fields every ``output.field_interval`` steps and a checkpoint every
+``output.checkpoint_interval`` steps and at the end. On any failure or
+interruption the summary says how the run ended and everything recorded so
+far stays on disk; :func:`run` with ``resume=True`` continues from the last
+checkpoint bit for bit (docs/outputs.md).
+
+Public API: :func:`run` (a scene from its config; optionally resumed, or
+started from another run's checkpoint, with a per-step callback that may end
+the run), :func:`check_output_directory`, :func:`steps_of`,
+:func:`make_solver`; checkpoints themselves: :mod:`partitioned.checkpoint`.
 """
 from __future__ import annotations
 
+import errno
+import json
 import math
+import shutil
 import time as _time
 from pathlib import Path
+from typing import Callable
 
 from mpi4py import MPI
 
+from partitioned import checkpoint as ckpt
 from partitioned.config import end_time
 from partitioned.coupled import FIELD_KIND, MonolithicSolver, PartitionedSolver
 from partitioned.outputs import (FieldWriter, QuantityRecorder, plot_quantities, select_quantities,
                                  write_summary)
 
+#: errnos that mean "no space left" (a full disk or an exhausted quota)
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 
-def make_scheme_factory(cfg: dict, log_path: Path | None):
-    """The coupling scheme of ``[solver]`` for given participants."""
+
+class OutputError(RuntimeError):
+    """Results cannot be written (unwritable directory, disk full); the
+    message names the path and what to do."""
+
+
+def make_scheme_factory(cfg: dict, log_path: Path | None, truncate_after_step: int | None = None):
+    """The coupling scheme of ``[solver]`` for given participants; its log
+    continues an existing one after ``truncate_after_step`` (a resumed run)."""
     from couplers import Convergence, CouplingScheme, IterationLog, make_acceleration
     from couplers.acceleration import ALLOWED_KEYS
     sol = cfg["solver"]
@@ -35,18 +57,20 @@ def make_scheme_factory(cfg: dict, log_path: Path | None):
                            min_iterations=sol["min_iterations"], max_iterations=sol["max_iterations"],
                            on_max_iterations=sol["on_max_iterations"],
                            divergence_factor=sol["divergence_factor"])
-        log = IterationLog(log_path) if log_path is not None else None
+        log = IterationLog(log_path, truncate_after_step) if log_path is not None else None
         # serial: the first participant (the fluid) alone, then all others
         return CouplingScheme(participants, kind=sol["scheme"], acceleration=make_acceleration(acc_cfg),
                               convergence=conv, log=log, initial=initial)
     return factory
 
 
-def make_solver(cfg: dict, problem, outdir: Path | None):
+def make_solver(cfg: dict, problem, outdir: Path | None, truncate_after_step: int | None = None):
+    """The monolithic solver or the partitioned coupler of ``[solver]``
+    (its log ``coupling.csv`` in ``outdir``, kept up to ``truncate_after_step``)."""
     if cfg["solver"]["kind"] == "monolithic":
         return MonolithicSolver(problem, cfg["solver"]["petsc_options"])
     log = outdir / "coupling.csv" if outdir is not None else None
-    return PartitionedSolver(problem, make_scheme_factory(cfg, log))
+    return PartitionedSolver(problem, make_scheme_factory(cfg, log, truncate_after_step))
 
 
 def steps_of(cfg: dict) -> list[float]:
@@ -55,41 +79,202 @@ def steps_of(cfg: dict) -> list[float]:
     return [t["start_time"] + (k + 1) * t["dt"] for k in range(n)]
 
 
-def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
-    """Run a scene end to end; returns a process exit code."""
+def check_output_directory(outdir: Path, comm=MPI.COMM_WORLD):
+    """Create ``outdir`` and prove that it is writable (rank 0), before any
+    meshing: :class:`OutputError` naming the directory otherwise."""
+    err = None
+    if comm.rank == 0:
+        try:
+            Path(outdir).mkdir(parents=True, exist_ok=True)
+            probe = Path(outdir) / ".write_test"
+            with open(probe, "wb") as f:
+                f.write(b"0" * 4096)
+                f.flush()
+            probe.unlink()
+        except OSError as exc:
+            what = "is on a full disk" if exc.errno in DISK_FULL else "is not writable"
+            err = OutputError(f"the output directory {outdir} {what} ({exc.strerror or exc}); "
+                              "choose another with --set output.directory='...'")
+    err = comm.bcast(err, root=0)
+    if err is not None:
+        raise err
+
+
+def estimated_output_bytes(cfg: dict, problem, steps: int) -> dict:
+    """A lower estimate of what the run writes [bytes]: checkpoints (two
+    coexist while one is replaced; the coupler's memory is not counted) and
+    VTK fields (ASCII, about 25 bytes per number, points and values)."""
+    dofs = {n: s.W.dofmap.index_map.size_global * s.W.dofmap.index_map_bs
+            for n, s in problem.subsolvers.items()}
+    nfun = {n: len(s.checkpoint_functions()) for n, s in problem.subsolvers.items()}
+    out = {"checkpoints": 2 * sum(dofs[n] * (8 + 24 + 8 * nfun[n]) for n in dofs)}
+    interval = cfg["output"]["field_interval"]
+    writes = math.ceil(steps / interval) if interval > 0 else 0
+    out["fields"] = writes * sum(25 * 4 * d for d in dofs.values())
+    return out
+
+
+def _check_free_space(outdir: Path, need: dict, comm):
+    err = None
+    if comm.rank == 0:
+        free = shutil.disk_usage(outdir).free
+        if free < sum(need.values()):
+            parts = ", ".join(f"{k} {v / 1e6:.1f} MB" for k, v in need.items())
+            err = OutputError(f"not enough free space in {outdir}: {free / 1e6:.1f} MB free, this "
+                              f"run writes at least {sum(need.values()) / 1e6:.1f} MB ({parts}); "
+                              "free space, or write fewer fields (output.field_interval)")
+    err = comm.bcast(err, root=0)
+    if err is not None:
+        raise err
+
+
+def _collective(comm, fn, what: str):
+    """Run a write that may happen on some ranks only; an OSError on any
+    rank is raised as :class:`OutputError` on every rank (no rank is left
+    waiting in the next collective solve)."""
+    err = None
+    try:
+        fn()
+    except OSError as exc:
+        err = (exc.errno, f"{exc.strerror or exc} ({getattr(exc, 'filename', None) or what})")
+    errs = [e for e in comm.allgather(err) if e is not None]
+    if errs:
+        code, msg = errs[0]
+        kind = "disk full" if code in DISK_FULL else "write failed"
+        raise OutputError(f"{kind} writing {what}: {msg}")
+
+
+def _previous_attempts(outdir: Path) -> list:
+    """The attempts recorded in an earlier summary; one that never wrote its
+    final summary (killed) is marked so, with the steps it recorded."""
+    try:
+        old = json.loads((outdir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return [{"status": "ended without a summary (no readable summary.json)"}]
+    attempts = old.get("attempts", [])
+    if attempts and attempts[-1].get("status") == "running":
+        rows = 0
+        try:
+            with open(outdir / "quantities.csv") as f:
+                rows = max(sum(1 for _ in f) - 1, 0)
+        except OSError:
+            pass
+        attempts[-1]["status"] = (f"ended without a summary (killed, or the machine stopped) "
+                                  f"after {rows} recorded steps")
+    return attempts
+
+
+def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = False,
+        initial_state: Path | str | None = None,
+        on_step: Callable[[int, float, dict], bool] | None = None) -> int:
+    """Run a scene end to end into ``output.directory``; returns 0.
+
+    ``resume``: continue the run in ``output.directory`` from its last
+    checkpoint (subsolvers, coupler and valve state; outputs of steps after
+    it are dropped and recomputed): the result equals an uninterrupted run's
+    bit for bit. Only ``time.end_time``/``time.cycles`` and ``output.*`` may
+    differ from the checkpointed run's config (:class:`CheckpointError`
+    names any other difference). ``initial_state``: a run directory whose
+    checkpoint (any scene on the same mesh and dt) gives every subsolver's
+    initial state; time, coupler and valve start from this config.
+    ``on_step(step, time, row)`` is called after every accepted step with the
+    row written to ``quantities.csv``; returning True ends the run there
+    (status "stopped by on_step", checkpoint written).
+
+    Raises the solver's errors, :class:`~partitioned.checkpoint.CheckpointError`,
+    :class:`OutputError` (unwritable directory, disk full) and
+    KeyboardInterrupt, each after the summary says how the run ended.
+    """
     from partitioned.build import build_problem
     comm = MPI.COMM_WORLD
     outdir = Path(cfg["output"]["directory"])
-    outdir.mkdir(parents=True, exist_ok=True)
-    if comm.rank == 0:  # a new run starts new logs (the coupler's log appends)
-        for stale in ("coupling.csv", "coupling_steps.csv"):
-            (outdir / stale).unlink(missing_ok=True)
-    comm.barrier()
+    if resume and initial_state is not None:
+        raise ValueError("resume and initial_state exclude each other")
+    manifest = None
+    if resume:
+        manifest = ckpt.read_manifest(outdir)
+        ckpt.check_resumable(manifest, cfg, outdir)
+    check_output_directory(outdir, comm)
+    first = manifest["step"] if resume else 0
+    attempts = []
+    if comm.rank == 0:
+        if resume:
+            attempts = _previous_attempts(outdir)
+        else:  # a new run starts new logs and forgets an earlier run's checkpoints
+            for stale in ("coupling.csv", "coupling_steps.csv", ckpt.MANIFEST):
+                (outdir / stale).unlink(missing_ok=True)
+            for old in (outdir / "checkpoints").glob("step_*.h5"):
+                old.unlink()
+    attempts = comm.bcast(attempts, root=0)
     t_build = _time.perf_counter()
     problem = build_problem(cfg, scene, bundle)
-    solver = make_solver(cfg, problem, outdir)
+    solver = make_solver(cfg, problem, outdir, first - 1 if resume else None)
+    iterations, participant_time = [], {}
+    info = {"scene": cfg["scene"]["name"], "solver": cfg["solver"]["kind"]}
+    if resume:
+        state = ckpt.load(outdir, manifest, problem, solver)
+        iterations, participant_time = list(state["iterations"]), dict(state["participant_time"])
+        info["resumed from"] = f"checkpoint at step {first} (t = {manifest['time']!r} s)"
+    elif initial_state is not None:
+        init = ckpt.load_initial_state(Path(initial_state), problem)
+        info["initial state"] = (f"{initial_state}: step {init['step']}, t = {init['time']!r} s "
+                                 f"of scene {init['config']['scene']['name']!r}")
     t_build = _time.perf_counter() - t_build
-    recorder = QuantityRecorder(outdir, comm)
-    fields = FieldWriter(outdir, problem.subsolvers, cfg["output"]["field_interval"])
     times = steps_of(cfg)
-    bar = _progress(len(times), progress and comm.rank == 0)
-    info = {"scene": cfg["scene"]["name"], "solver": cfg["solver"]["kind"],
-            "steps planned": len(times), "build: mesh, subsolvers, assembly [s]": t_build}
-    iterations, status, t_loop = [], "completed", _time.perf_counter()
-    participant_time = {}
+    if first > len(times):
+        raise ckpt.CheckpointError(f"the checkpoint in {outdir}/ is at step {first}, past this "
+                                   f"run's {len(times)} steps: extend time.end_time to continue")
+    _check_free_space(outdir, estimated_output_bytes(cfg, problem, len(times) - first), comm)
+    recorder = QuantityRecorder(outdir, comm, keep_steps_before=first if resume else None)
+    fields = FieldWriter(outdir, problem.subsolvers, cfg["output"]["field_interval"], first_step=first,
+                         keep_until=manifest["time"] if resume else None, comm=comm)
+    interval = cfg["output"]["checkpoint_interval"]
+    attempts.append({"from step": first, "status": "running"})
+    info.update({"steps planned": len(times), "build: mesh, subsolvers, assembly [s]": t_build,
+                 "status": "running", "attempts": attempts})
+    if comm.rank == 0:
+        write_summary(outdir, info)   # says "running" until the run ends (a killed run keeps it)
+    bar = _progress(len(times), first, progress and comm.rank == 0)
+    status, t_loop, last_checkpoint = "completed", _time.perf_counter(), first if resume else None
+
+    def save_checkpoint(done, t):
+        nonlocal last_checkpoint
+        ckpt.save(outdir, cfg, problem, solver, done, t,
+                  {"iterations": iterations, "participant_time": participant_time})
+        last_checkpoint = done
+
     try:
-        for k, t in enumerate(times):
+        for k in range(first, len(times)):
+            t = times[k]
             report = solver.step(k, t)
             its = report.iterations
             iterations.append(its)
             for name, seconds in getattr(report, "wall_time", {}).items():
                 participant_time[name] = participant_time.get(name, 0.0) + seconds
             problem.advance(t)
-            recorder.record({"time": t, "step": k, "iterations": its,
-                             **select_quantities(problem.quantities(t), cfg["output"]["quantities"])})
-            fields.write(k, t)
+            row = {"time": t, "step": k, "iterations": its,
+                   **select_quantities(problem.quantities(t), cfg["output"]["quantities"])}
+            _collective(comm, lambda: recorder.record(row), str(recorder.path))
+            _collective(comm, lambda: fields.write(k, t), f"{outdir}/fields")
             bar.update(1)
             bar.set_postfix(t=f"{t:.4f}s", its=its)
+            stop = on_step is not None and bool(on_step(k, t, row))
+            done = k + 1
+            if stop or done == len(times) or (interval > 0 and done % interval == 0):
+                try:
+                    save_checkpoint(done, t)
+                except OSError as exc:
+                    raise OutputError(f"{'disk full' if exc.errno in DISK_FULL else 'write failed'} "
+                                      f"writing the checkpoint after step {done}: {exc}") from exc
+            if stop:
+                status = f"stopped by on_step after step {done} (t = {t!r} s)"
+                break
+    except KeyboardInterrupt:
+        status = f"interrupted at step {len(iterations)}"
+        raise
+    except OutputError as exc:
+        status = f"failed at step {len(iterations)}: {exc}"
+        raise
     except Exception as exc:  # keep what is on disk, say what happened, re-raise
         status = f"failed at step {len(iterations)}: {type(exc).__name__}: {exc}"
         raise
@@ -97,17 +282,29 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
         bar.close()
         recorder.close()
         fields.close()
+        if status != "completed" and not status.startswith("stopped"):
+            status += (f"; resume with `partitioned run --resume {outdir}` (checkpoint at step "
+                       f"{last_checkpoint})" if last_checkpoint is not None
+                       else "; no checkpoint was written yet")
+        attempts[-1]["status"] = status
         if comm.rank == 0:
             info.update({"status": status, "steps done": len(iterations),
                          "time loop [s]": _time.perf_counter() - t_loop,
                          "mean iterations per step": (sum(iterations) / len(iterations)) if iterations else math.nan,
-                         "max iterations per step": max(iterations) if iterations else 0})
+                         "max iterations per step": max(iterations) if iterations else 0,
+                         "last checkpoint": (f"step {last_checkpoint} ({ckpt.MANIFEST})"
+                                             if last_checkpoint is not None else "none")})
             if participant_time:
                 info["wall time per participant [s]"] = participant_time
-            png = plot_quantities(recorder.path, outdir / "quantities.png", cfg["scene"]["name"])
-            if png is not None:
-                info["figure"] = str(png.name)
-            write_summary(outdir, info)
+            try:
+                png = plot_quantities(recorder.path, outdir / "quantities.png", cfg["scene"]["name"])
+                if png is not None:
+                    info["figure"] = str(png.name)
+                write_summary(outdir, info)
+            except OSError as exc:  # e.g. the disk is full: say so, keep the original error
+                import sys
+                print(f"partitioned: could not write the summary in {outdir}: {exc}; the run "
+                      f"ended with: {status}", file=sys.stderr)
     if comm.rank == 0:
         print(f"done: {len(iterations)} steps, results in {outdir}/ (quantities.csv, summary.md"
               + (", coupling.csv" if cfg["solver"]["kind"] == "partitioned" else "") + ")")
@@ -120,8 +317,8 @@ class _NoBar:
     def close(self): pass
 
 
-def _progress(total: int, enabled: bool):
+def _progress(total: int, initial: int, enabled: bool):
     if not enabled:
         return _NoBar()
     from tqdm import tqdm
-    return tqdm(total=total, unit="step", dynamic_ncols=True)
+    return tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True)
