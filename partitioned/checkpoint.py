@@ -172,6 +172,18 @@ def _read_verified(outdir: Path, manifest: dict) -> bytes:
     return data
 
 
+def verify(outdir: Path, manifest: dict, comm):
+    """CheckpointError (on every rank) if the checkpoint file is missing,
+    truncated or corrupt: checked before any meshing."""
+    err = None
+    if comm.rank == 0:
+        try:
+            _read_verified(outdir, manifest)
+        except CheckpointError as exc:
+            err = exc
+    _bcast_error(comm, err)
+
+
 def _open(outdir: Path, manifest: dict, comm):
     """Rank 0: the verified checkpoint as an open h5py File (others: None)."""
     err, f = None, None

@@ -194,6 +194,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
     if resume:
         manifest = ckpt.read_manifest(outdir)
         ckpt.check_resumable(manifest, cfg, outdir)
+        ckpt.verify(outdir, manifest, comm)
     check_output_directory(outdir, comm)
     first = manifest["step"] if resume else 0
     attempts = []
@@ -236,6 +237,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
         write_summary(outdir, info)   # says "running" until the run ends (a killed run keeps it)
     bar = _progress(len(times), first, progress and comm.rank == 0)
     status, t_loop, last_checkpoint = "completed", _time.perf_counter(), first if resume else None
+    recorded = first  # steps whose row is in quantities.csv
 
     def save_checkpoint(done, t):
         nonlocal last_checkpoint
@@ -255,6 +257,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
             row = {"time": t, "step": k, "iterations": its,
                    **select_quantities(problem.quantities(t), cfg["output"]["quantities"])}
             _collective(comm, lambda: recorder.record(row), str(recorder.path))
+            recorded = k + 1
             _collective(comm, lambda: fields.write(k, t), f"{outdir}/fields")
             bar.update(1)
             bar.set_postfix(t=f"{t:.4f}s", its=its)
@@ -270,25 +273,30 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
                 status = f"stopped by on_step after step {done} (t = {t!r} s)"
                 break
     except KeyboardInterrupt:
-        status = f"interrupted at step {len(iterations)}"
+        status = f"interrupted at step {recorded}"
         raise
     except OutputError as exc:
-        status = f"failed at step {len(iterations)}: {exc}"
+        status = f"failed at step {recorded}: {exc}"
         raise
     except Exception as exc:  # keep what is on disk, say what happened, re-raise
-        status = f"failed at step {len(iterations)}: {type(exc).__name__}: {exc}"
+        status = f"failed at step {recorded}: {type(exc).__name__}: {exc}"
         raise
     finally:
-        bar.close()
-        recorder.close()
-        fields.close()
+        close_error = None
+        for close in (bar.close, recorder.close, fields.close):
+            try:  # must not hide the error that ended the run
+                close()
+            except OSError as exc:
+                close_error = close_error or exc
+        if close_error is not None and not status.startswith(("failed", "interrupted")):
+            status = f"failed at step {recorded}: write failed closing the outputs: {close_error}"
         if status != "completed" and not status.startswith("stopped"):
             status += (f"; resume with `partitioned run --resume {outdir}` (checkpoint at step "
                        f"{last_checkpoint})" if last_checkpoint is not None
                        else "; no checkpoint was written yet")
         attempts[-1]["status"] = status
         if comm.rank == 0:
-            info.update({"status": status, "steps done": len(iterations),
+            info.update({"status": status, "steps done": recorded,
                          "time loop [s]": _time.perf_counter() - t_loop,
                          "mean iterations per step": (sum(iterations) / len(iterations)) if iterations else math.nan,
                          "max iterations per step": max(iterations) if iterations else 0,
@@ -297,16 +305,19 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
             if participant_time:
                 info["wall time per participant [s]"] = participant_time
             try:
-                png = plot_quantities(recorder.path, outdir / "quantities.png", cfg["scene"]["name"])
-                if png is not None:
-                    info["figure"] = str(png.name)
+                if recorded >= 2:  # a curve needs two points
+                    png = plot_quantities(recorder.path, outdir / "quantities.png", cfg["scene"]["name"])
+                    if png is not None:
+                        info["figure"] = str(png.name)
                 write_summary(outdir, info)
             except OSError as exc:  # e.g. the disk is full: say so, keep the original error
                 import sys
                 print(f"partitioned: could not write the summary in {outdir}: {exc}; the run "
                       f"ended with: {status}", file=sys.stderr)
+    if close_error is not None:
+        raise OutputError(status) from close_error
     if comm.rank == 0:
-        print(f"done: {len(iterations)} steps, results in {outdir}/ (quantities.csv, summary.md"
+        print(f"done: {recorded} steps, results in {outdir}/ (quantities.csv, summary.md"
               + (", coupling.csv" if cfg["solver"]["kind"] == "partitioned" else "") + ")")
     return 0
 

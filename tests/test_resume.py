@@ -1,0 +1,292 @@
+"""Runs that lose nothing: checkpoints, ``partitioned run --resume``, a real
+run killed by SIGINT or SIGKILL and resumed, refused checkpoints (truncated,
+corrupt, another scene, mesh or dt), an unwritable or full disk.
+
+"Bit for bit" is meant literally: quantities.csv holds every float as its
+shortest round-trip repr, so equal text means equal doubles; the coupling
+logs are compared without their wall-time columns."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from partitioned import timeloop
+from partitioned.checkpoint import MANIFEST, CheckpointError
+from partitioned.cli import main
+from partitioned.config import load_config
+from partitioned.outputs import _read_pvd
+from partitioned.scene import Scene
+
+pytestmark = pytest.mark.fem
+
+ROOT = Path(__file__).resolve().parents[1]
+BOX = str(ROOT / "configs" / "fluid_porous_box.toml")
+# the box at parameters where the parallel IQN-ILS coupling converges (as in test_timeloop)
+MILD = ["time.dt=5e-4", "parameters.storage_coefficient=1e-4", "parameters.slip_rate_coefficient=0.01"]
+STEPS = 16
+BOX_SETTINGS = MILD + [f"time.end_time={STEPS * 5e-4!r}", "output.checkpoint_interval=4",
+                       "output.field_interval=4"]
+
+
+def _box(out, *extra):
+    return load_config(BOX, BOX_SETTINGS + [f"output.directory={str(out)!r}", *extra])
+
+
+def _run(cfg, **kw):
+    return timeloop.run(cfg, Scene.from_config(cfg), progress=False, **kw)
+
+
+def _rows(path, drop_wall=True):
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if drop_wall:
+        rows = [{k: v for k, v in r.items() if not k.startswith("wall:")} for r in rows]
+    return rows
+
+
+def _summary(out):
+    return json.loads((Path(out) / "summary.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted partitioned run of the box, 16 steps."""
+    out = tmp_path_factory.mktemp("reference")
+    assert _run(_box(out)) == 0
+    return out
+
+
+def _same_as_reference(out, reference):
+    assert (out / "quantities.csv").read_text() == (reference / "quantities.csv").read_text()
+    assert _rows(out / "coupling.csv") == _rows(reference / "coupling.csv")
+    assert _rows(out / "coupling_steps.csv") == _rows(reference / "coupling_steps.csv")
+
+
+def test_partitioned_resume_equals_uninterrupted_run(reference, tmp_path):
+    """6 steps, then --resume to 16: quantities, residuals and iteration
+    counts of every step equal the uninterrupted run's bit for bit (the
+    IQN-ILS columns, scaling and the scheme's interface data travel in the
+    checkpoint); the field index lists the same times."""
+    assert _run(_box(tmp_path, "time.end_time=0.003")) == 0
+    manifest = json.loads((tmp_path / MANIFEST).read_text())
+    assert manifest["step"] == 6 and len(_rows(tmp_path / "quantities.csv")) == 6
+    assert _run(_box(tmp_path), resume=True) == 0
+    _same_as_reference(tmp_path, reference)
+    assert int(_rows(reference / "coupling_steps.csv")[0]["iterations"]) > 3  # a real coupling
+    for name in ("fluid", "poroelastic"):
+        times = [t for t, _ in _read_pvd(tmp_path / "fields" / f"{name}.pvd")]
+        assert times == [t for t, _ in _read_pvd(reference / "fields" / f"{name}.pvd")]
+    s = _summary(tmp_path)
+    assert s["status"] == "completed" and s["steps done"] == STEPS
+    assert [a["from step"] for a in s["attempts"]] == [0, 6]
+
+
+def test_monolithic_resume_with_valve_equals_uninterrupted_run(tmp_path):
+    """The CNS with injection and the absorption valve, monolithic: the valve
+    measures its threshold over the first 'cycle' (4 steps here) and opens
+    later; a run stopped by on_step after step 3 (mid-measurement) and
+    resumed gives the uninterrupted run's quantities and valve iterations
+    bit for bit."""
+    from partitioned.build import build_mesh_of
+    settings = ["geometry.refinement=-2", "solver.kind=monolithic", "parameters.absorption_threshold=nan",
+                "time.cycle_period=0.05", "parameters.injection_start=0.05", "time.end_time=0.1",
+                "output.checkpoint_interval=0"]
+    cfg = {d: load_config(ROOT / "configs" / "cns_injection.toml",
+                          settings + [f"output.directory={str(tmp_path / d)!r}"]) for d in ("ref", "split")}
+    bundle = build_mesh_of(cfg["ref"])
+    scene = Scene.from_config(cfg["ref"])
+    assert timeloop.run(cfg["ref"], scene, bundle, progress=False) == 0
+    stop_after_3 = lambda step, t, row: step == 2  # noqa: E731
+    assert timeloop.run(cfg["split"], scene, bundle, progress=False, on_step=stop_after_3) == 0
+    assert "stopped by on_step after step 3" in _summary(tmp_path / "split")["status"]
+    assert timeloop.run(cfg["split"], scene, bundle, progress=False, resume=True) == 0
+    ref = (tmp_path / "ref" / "quantities.csv").read_text()
+    assert (tmp_path / "split" / "quantities.csv").read_text() == ref
+    rows = _rows(tmp_path / "ref" / "quantities.csv")
+    rates = [float(r["valve.absorption_rate_ml_per_s"]) for r in rows]
+    assert rates[:4] == [0.0] * 4 and max(rates) > 0  # the valve state mattered
+
+
+# ------------------------------------------------------------ killed runs
+def _kill_mid_run(out: Path, sig) -> tuple[int, int]:
+    """Start ``partitioned run`` on the box, send ``sig`` once 6 steps are
+    recorded (past the checkpoint at step 4); returns (exit code, rows)."""
+    cmd = [sys.executable, "-m", "partitioned.cli", "run", BOX]
+    for s in BOX_SETTINGS + [f"output.directory={str(out)!r}"]:
+        cmd += ["--set", s]
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    q = out / "quantities.csv"
+    with open(out.parent / f"{out.name}.stderr", "w") as err:
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=err)
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None:
+            if q.exists() and len(q.read_text().splitlines()) - 1 >= 6:
+                break
+            time.sleep(0.01)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        proc.send_signal(sig)
+        code = proc.wait(timeout=120)
+    return code, len(_rows(q))
+
+
+def _completed_steps_readable(out, reference, n):
+    """Every recorded step equals the reference's (so it is complete and
+    readable), and the coupling log holds every iteration of those steps."""
+    rows = _rows(out / "quantities.csv")
+    assert 6 <= n < STEPS and len(rows) == n
+    assert rows == _rows(reference / "quantities.csv")[:n]
+    steps = _rows(out / "coupling_steps.csv")
+    assert steps[:n] == _rows(reference / "coupling_steps.csv")[:n]
+    its = [r for r in _rows(out / "coupling.csv") if int(r["step"]) < n]
+    assert its == [r for r in _rows(reference / "coupling.csv") if int(r["step"]) < n]
+
+
+def test_sigint_mid_run_is_reported_and_resumed(reference, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    code, n = _kill_mid_run(out, signal.SIGINT)
+    assert code == 130
+    _completed_steps_readable(out, reference, n)
+    s = _summary(out)
+    assert s["status"].startswith(f"interrupted at step {n};") and "--resume" in s["status"]
+    assert f"interrupted at step {n}" in (out / "summary.md").read_text()
+    assert main(["run", "--resume", str(out)]) == 0
+    _same_as_reference(out, reference)
+    s = _summary(out)
+    assert s["status"] == "completed" and s["attempts"][0]["status"].startswith("interrupted")
+
+
+def test_sigkill_mid_run_is_marked_and_resumed(reference, tmp_path):
+    """After SIGKILL nothing could write a summary: summary.json still says
+    "running"; the resumed run's summary says the previous attempt ended
+    without one, and its field files hold the reference's values."""
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+    from vtkmodules.vtkIOXML import vtkXMLPUnstructuredGridReader
+    out = tmp_path / "run"
+    out.mkdir()
+    code, n = _kill_mid_run(out, signal.SIGKILL)
+    assert code == -signal.SIGKILL
+    _completed_steps_readable(out, reference, n)
+    assert _summary(out)["status"] == "running"
+    assert main(["run", "--resume", str(out)]) == 0
+    _same_as_reference(out, reference)
+    first = _summary(out)["attempts"][0]["status"]
+    assert first.startswith("ended without a summary") and f"after {n} recorded steps" in first
+    for name, arrays in (("fluid", ("velocity", "pressure")),
+                         ("poroelastic", ("displacement", "pore_pressure", "total_pressure"))):
+        mine, ref = (_read_pvd(d / "fields" / f"{name}.pvd") for d in (out, reference))
+        assert [t for t, _ in mine] == [t for t, _ in ref] and len(ref) == STEPS // 4
+        for (_, fa), (_, fb) in zip(mine, ref):
+            data = []
+            for d, f in ((out, fa), (reference, fb)):
+                r = vtkXMLPUnstructuredGridReader()
+                r.SetFileName(str(d / "fields" / f))
+                r.Update()
+                data.append(r.GetOutput().GetPointData())
+            for a in arrays:
+                assert (vtk_to_numpy(data[0].GetArray(a)) == vtk_to_numpy(data[1].GetArray(a))).all()
+
+
+# ------------------------------------------------------ refused checkpoints
+@pytest.fixture()
+def finished(reference, tmp_path):
+    """A copy of the reference run (its checkpoint at step 16)."""
+    out = tmp_path / "copy"
+    shutil.copytree(reference, out)
+    return out
+
+
+def _refused(capsys, argv, *fragments):
+    assert main(argv) == 4
+    err = capsys.readouterr().err
+    for frag in fragments:
+        assert frag in err, err
+    return err
+
+
+def test_truncated_checkpoint_is_refused(finished, capsys):
+    m = json.loads((finished / MANIFEST).read_text())
+    h5 = finished / m["file"]
+    h5.write_bytes(h5.read_bytes()[: m["bytes"] // 2])
+    before = (finished / "quantities.csv").read_text()
+    _refused(capsys, ["run", "--resume", str(finished)], "truncated", str(h5))
+    assert (finished / "quantities.csv").read_text() == before   # nothing restarted
+
+
+def test_corrupt_checkpoint_is_refused(finished, capsys):
+    m = json.loads((finished / MANIFEST).read_text())
+    h5 = finished / m["file"]
+    data = bytearray(h5.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    h5.write_bytes(bytes(data))
+    _refused(capsys, ["run", "--resume", str(finished)], "corrupt", "SHA-256")
+
+
+def test_unreadable_manifest_and_missing_checkpoint_are_refused(finished, tmp_path, capsys):
+    (finished / MANIFEST).write_text('{"format": 1, "step": ')
+    _refused(capsys, ["run", "--resume", str(finished)], "unreadable", MANIFEST)
+    _refused(capsys, ["run", "--resume", str(tmp_path / "nothing")], "no checkpoint")
+
+
+@pytest.mark.parametrize("argv, named", [
+    ([str(ROOT / "configs" / "spinal_segment.toml")], "scene.name = 'fluid_porous_box' in the checkpoint, 'spinal_segment' here"),
+    ([BOX] + [a for s in BOX_SETTINGS for a in ("--set", s)] + ["--set", "geometry.refinement=1"],
+     "geometry.refinement = 0 in the checkpoint, 1 here"),
+    ([BOX] + [a for s in BOX_SETTINGS for a in ("--set", s)] + ["--set", "time.dt=1e-3"],
+     "time.dt = 0.0005 in the checkpoint, 0.001 here"),
+], ids=["scene", "mesh", "dt"])
+def test_checkpoint_of_another_scene_mesh_or_dt_is_refused(finished, capsys, argv, named):
+    _refused(capsys, ["run", *argv, "--resume", str(finished)], named)
+
+
+def test_initial_state_on_another_dt_is_refused_by_the_subsolver(reference, tmp_path):
+    """Starting a *different* run from a checkpoint (the injection-after-
+    physiology path) allows another scene, but the subsolvers refuse a state
+    of another dt (or mesh) by name."""
+    cfg = _box(tmp_path, "time.dt=1e-3")
+    with pytest.raises(CheckpointError, match=r"dt = 0\.0005 s != this subsolver's dt = 0\.001 s"):
+        _run(cfg, initial_state=reference)
+
+
+# --------------------------------------------------------------- the disk
+def test_unwritable_output_directory_is_refused_before_meshing(tmp_path):
+    ro = tmp_path / "read_only"
+    ro.mkdir()
+    ro.chmod(0o555)
+    out = ro / "results"
+    cmd = [sys.executable, "-m", "partitioned.cli", "run", BOX, "--set", f"output.directory={str(out)!r}"]
+    drop = None
+    if os.geteuid() == 0:  # root ignores permission bits: run as nobody
+        drop = lambda: (os.setgid(65534), os.setuid(65534))  # noqa: E731
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, preexec_fn=drop,
+                          env={**os.environ, "OPENBLAS_NUM_THREADS": "1", "HOME": str(tmp_path)})
+    assert proc.returncode == 3, proc.stderr[-2000:]
+    assert f"the output directory {out} is not writable" in proc.stderr
+    assert not out.exists()
+
+
+def test_disk_full_during_the_run_ends_with_a_clear_message(tmp_path):
+    """quantities.csv on /dev/full: every write fails with ENOSPC, as on a
+    full disk (the directory itself stays writable, so the run starts)."""
+    (tmp_path / "quantities.csv").symlink_to("/dev/full")
+    with pytest.raises(timeloop.OutputError, match="disk full writing .*quantities.csv"):
+        _run(_box(tmp_path, "time.end_time=0.002"))
+    summary = (tmp_path / "summary.md").read_text()
+    assert "failed at step 0: disk full" in summary
+
+
+def test_too_little_free_space_is_refused_before_the_time_loop(tmp_path, monkeypatch):
+    real = shutil.disk_usage
+    monkeypatch.setattr(timeloop.shutil, "disk_usage", lambda p: real(p)._replace(free=10_000))
+    with pytest.raises(timeloop.OutputError, match=r"not enough free space .* 0\.0 MB free"):
+        _run(_box(tmp_path))
+    assert not (tmp_path / "quantities.csv").exists()
