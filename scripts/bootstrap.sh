@@ -5,11 +5,12 @@
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 
-# Debian's DOLFINx stack, plots and progress bars, and OpenBLAS: without it
-# Debian's MUMPS runs on the reference BLAS, 14x slower on 3D factorisations.
+# Debian's DOLFINx stack, plots and progress bars, VTK (the tests read the
+# field files back with its XML reader), and OpenBLAS: without it Debian's
+# MUMPS runs on the reference BLAS, 14x slower on 3D factorisations.
 packages="python3-dolfinx python3-petsc4py python3-mpi4py python3-h5py python3-scipy
 python3-pytest python3-gmsh python3-matplotlib python3-tqdm python3-venv
-python3-setuptools libopenblas0-pthread"
+python3-setuptools python3-vtk9 libopenblas0-pthread"
 missing=()
 for p in $packages; do
   dpkg-query -W -f='${db:Status-Status}' "$p" 2>/dev/null | grep -qx installed || missing+=("$p")
