@@ -189,8 +189,9 @@ class FieldWriter:
             datasets = []
             if keep_until is not None and comm.rank == 0:  # times past it are recomputed
                 datasets = [d for d in _read_pvd(index) if d[0] <= keep_until]
-            if comm.rank == 0:
+            if comm.rank == 0:  # the index lists only this run's times from the start
                 segment.parent.mkdir(parents=True, exist_ok=True)
+                _write_pvd(index, datasets)
             comm.barrier()
             vtk = dolfinx.io.VTKFile(sub.W.mesh.comm, str(segment), "w")
             self.files[name] = {"vtk": vtk, "group": group, "index": index, "segment": segment,

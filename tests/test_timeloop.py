@@ -34,7 +34,7 @@ def test_partitioned_run_writes_every_output(tmp_path):
     assert {"res_abs:porous_pressure", "res_abs:porous_velocity", "qn_used", "qn_filtered",
             "wall:fluid", "wall:poroelastic"} <= set(its[0])
     for f in ("summary.md", "summary.json", "quantities.png", "fields/fluid.pvd",
-              "fields/poroelastic.pvd"):
+              "fields/poroelastic.pvd", "checkpoint.json", "checkpoints/step_000004.h5"):
         assert (tmp_path / f).exists(), f
     assert "completed" in (tmp_path / "summary.md").read_text()
 
