@@ -134,7 +134,7 @@ def main(argv=None) -> int:
     except ConfigError as exc:
         print(f"partitioned: configuration error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:  # the summary already says where; no traceback
+    except KeyboardInterrupt:  # also SIGTERM (timeloop.Terminated); the summary says where
         print("partitioned: interrupted (summary.md says at which step; --resume DIR continues)",
               file=sys.stderr)
         return 130

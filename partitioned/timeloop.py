@@ -20,6 +20,7 @@ import errno
 import json
 import math
 import shutil
+import signal
 import time as _time
 from pathlib import Path
 from typing import Callable
@@ -34,6 +35,22 @@ from partitioned.outputs import (FieldWriter, QuantityRecorder, plot_quantities,
 
 #: errnos that mean "no space left" (a full disk or an exhausted quota)
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (a batch system's or mpirun's stop) during the time loop."""
+
+
+def _raise_on_sigterm():
+    """SIGTERM ends the loop like Ctrl-C, so the summary says where; returns
+    a function that puts the previous handler back."""
+    def handler(signum, frame):
+        raise Terminated()
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: leave signals alone
+        return lambda: None
+    return lambda: signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 class OutputError(RuntimeError):
@@ -245,6 +262,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
                   {"iterations": iterations, "participant_time": participant_time})
         last_checkpoint = done
 
+    restore_sigterm = _raise_on_sigterm()
     try:
         for k in range(first, len(times)):
             t = times[k]
@@ -272,8 +290,8 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
             if stop:
                 status = f"stopped by on_step after step {done} (t = {t!r} s)"
                 break
-    except KeyboardInterrupt:
-        status = f"interrupted at step {recorded}"
+    except KeyboardInterrupt as exc:
+        status = f"{'terminated (SIGTERM)' if isinstance(exc, Terminated) else 'interrupted'} at step {recorded}"
         raise
     except OutputError as exc:
         status = f"failed at step {recorded}: {exc}"
@@ -282,6 +300,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
         status = f"failed at step {recorded}: {type(exc).__name__}: {exc}"
         raise
     finally:
+        restore_sigterm()
         close_error = None
         for close in (bar.close, recorder.close, fields.close):
             try:  # must not hide the error that ended the run
