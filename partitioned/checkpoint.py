@@ -32,7 +32,8 @@ import numpy as np
 MANIFEST = "checkpoint.json"
 FORMAT = 1
 #: config keys a resumed run may change: they do not alter the steps already done
-RESUMABLE_CHANGES = ("time.end_time", "time.cycles", "output.")
+RESUMABLE_CHANGES = ("time.end_time", "time.cycles", "output.directory", "output.field_interval",
+                     "output.checkpoint_interval")
 
 
 class CheckpointError(ValueError):

@@ -189,8 +189,8 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
     ``resume``: continue the run in ``output.directory`` from its last
     checkpoint (subsolvers, coupler and valve state; outputs of steps after
     it are dropped and recomputed): the result equals an uninterrupted run's
-    bit for bit. Only ``time.end_time``/``time.cycles`` and ``output.*`` may
-    differ from the checkpointed run's config (:class:`CheckpointError`
+    bit for bit. Only ``time.end_time``/``time.cycles`` and the output
+    directory and intervals may differ from the checkpointed run's config (:class:`CheckpointError`
     names any other difference). ``initial_state``: a run directory whose
     checkpoint (any scene on the same mesh and dt) gives every subsolver's
     initial state; time, coupler and valve start from this config.
@@ -307,18 +307,19 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
                 close()
             except OSError as exc:
                 close_error = close_error or exc
-        if close_error is not None and not status.startswith(("failed", "interrupted")):
+        if close_error is not None and not status.startswith(("failed", "interrupted", "terminated")):
             status = f"failed at step {recorded}: write failed closing the outputs: {close_error}"
         if status != "completed" and not status.startswith("stopped"):
             status += (f"; resume with `partitioned run --resume {outdir}` (checkpoint at step "
                        f"{last_checkpoint})" if last_checkpoint is not None
                        else "; no checkpoint was written yet")
         attempts[-1]["status"] = status
+        done_its = iterations[:recorded]  # without a step interrupted before its row
         if comm.rank == 0:
             info.update({"status": status, "steps done": recorded,
                          "time loop [s]": _time.perf_counter() - t_loop,
-                         "mean iterations per step": (sum(iterations) / len(iterations)) if iterations else math.nan,
-                         "max iterations per step": max(iterations) if iterations else 0,
+                         "mean iterations per step": (sum(done_its) / len(done_its)) if done_its else math.nan,
+                         "max iterations per step": max(done_its) if done_its else 0,
                          "last checkpoint": (f"step {last_checkpoint} ({ckpt.MANIFEST})"
                                              if last_checkpoint is not None else "none")})
             if participant_time:
