@@ -257,6 +257,26 @@ def test_initial_state_on_another_dt_is_refused_by_the_subsolver(reference, tmp_
         _run(cfg, initial_state=reference)
 
 
+def test_initial_state_continues_another_run(tmp_path):
+    """The injection-after-physiology path: a run started from another run's
+    last state (monolithic box, 4 steps) continues it: its 2 steps equal
+    steps 5-6 of one 6-step run to 1e-12 relative (not bit for bit: its
+    times are start_time + k dt, summed differently)."""
+    mono = ["solver.kind=monolithic", "output.field_interval=0"]
+    first, whole, cont = (tmp_path / d for d in ("first", "whole", "cont"))
+    assert _run(_box(first, *mono, "time.end_time=0.002")) == 0
+    assert _run(_box(whole, *mono, "time.end_time=0.003")) == 0
+    assert _run(_box(cont, *mono, "time.start_time=0.002", "time.end_time=0.003"),
+                initial_state=first) == 0
+    got, ref = _rows(cont / "quantities.csv"), _rows(whole / "quantities.csv")[4:]
+    assert len(got) == len(ref) == 2
+    for a, b in zip(got, ref):
+        for key in b:
+            if key not in ("step",):
+                assert abs(float(a[key]) - float(b[key])) <= 1e-12 * abs(float(b[key])), key
+    assert "step 4, t = 0.002 s of scene 'fluid_porous_box'" in _summary(cont)["initial state"]
+
+
 # --------------------------------------------------------------- the disk
 def test_unwritable_output_directory_is_refused_before_meshing(tmp_path):
     ro = tmp_path / "read_only"
