@@ -1,4 +1,4 @@
-"""Reductions over an mpi4py communicator (or none, for serial use).
+"""Reductions over an mpi4py communicator (``None``: serial, no communication).
 
 All norms and dot products in :mod:`couplers` go through :class:`Reducer`, so
 that each rank only ever holds its *owned* entries of the interface data and
@@ -8,15 +8,12 @@ from __future__ import annotations
 
 import numpy as np
 
-try:  # mpi4py is optional for purely serial use
-    from mpi4py import MPI as _MPI
-except Exception:  # pragma: no cover - mpi4py is installed on our machines
-    _MPI = None
+from mpi4py import MPI as _MPI
 
 
 def default_comm():
-    """``MPI.COMM_WORLD`` if mpi4py is importable, else ``None`` (serial)."""
-    return _MPI.COMM_WORLD if _MPI is not None else None
+    """``MPI.COMM_WORLD``: every rank of the run takes part in the coupling."""
+    return _MPI.COMM_WORLD
 
 
 class Reducer:
@@ -48,8 +45,3 @@ class Reducer:
 
     def norm(self, a) -> float:
         return float(np.sqrt(self.sum(np.array([np.dot(a, a)]))[0]))
-
-    def max_float(self, value: float) -> float:
-        if self.size == 1:
-            return float(value)
-        return float(self.comm.allreduce(float(value), op=_MPI.MAX))

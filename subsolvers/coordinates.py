@@ -73,10 +73,6 @@ class Coordinates:
                               (0.0, u[0] / self.x[0], 0.0),
                               (g[1, 0], 0.0, g[1, 1])))
 
-    def grad_scalar(self, p):
-        """Gradient of a scalar field, as a mesh vector."""
-        return ufl.grad(p)
-
     def div(self, u):
         """Divergence of a vector field (adds u_r/r in axisymmetric mode)."""
         if not self.axisymmetric:

@@ -446,43 +446,6 @@ def qoi_run(mode: str = "cartesian", n: int = 6, steps: int = 3, dt: float = 0.0
     return q
 
 
-def timing_study(cns_mesh_size: float = 0.85, box_sizes=(6, 8), repeats: int = 5) -> list[dict]:
-    """Wall times of the solver phases on the CNS axisymmetric porous submesh
-    (mesh_size 0.85: ~52k dofs) and 3D Sigma-boxes: ``assembly`` (the whole
-    constructor, forms already JIT-compiled: a second construction),
-    ``factorisation`` (MUMPS), ``solve`` (rhs + B y + back-substitution,
-    median of ``repeats``)."""
-    import time
-    from partitioned.geometry import build_mesh, extract_submesh
-    from partitioned.parameters import DEFAULTS
-    from subsolvers.poroelastic import PoroelasticSolver
-
-    def run(label, sub, mode, terms):
-        for _ in range(2):
-            s = PoroelasticSolver(sub, mode, DEFAULTS, 0.0125, terms=terms)
-        y = s.inputs["fluid_velocity"].B.createVecRight()
-        t0 = time.perf_counter()
-        s.factorize()
-        tf = time.perf_counter() - t0
-        ts = []
-        for k in range(repeats):
-            s.solve((k + 1) * s.dt, {"fluid_velocity": y})
-            s.advance()
-            ts.append(s.timings["solve"])
-        return {"case": label, "ndofs": s.W.dofmap.index_map.size_global,
-                "assembly_s": s.timings["assembly"], "factorisation_s": tf,
-                "solve_s": float(np.median(ts)), "processes": s.comm.size}
-
-    rows = []
-    b = extract_submesh(build_mesh("cns", "axisymmetric", mesh_size=cns_mesh_size), ["porous"])
-    rows.append(run("cns-axisymmetric", SubmeshData(b.mesh, b.cell_tags, b.facet_tags),
-                    "axisymmetric", None))
-    for n in box_sizes:
-        rows.append(run(f"box-3d-n{n}", mms_mesh("3d", n), "cartesian",
-                        {"clamped": ["porous_outer"]}))
-    return rows
-
-
 if __name__ == "__main__":  # pragma: no cover - used by tests through mpirun
     import json
     import sys
