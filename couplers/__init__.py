@@ -7,12 +7,12 @@ and on participants (callables from read fields to written fields).
 
 Main entry points: :class:`CouplingScheme` (serial Gauss–Seidel or parallel
 Jacobi implicit coupling), the accelerations :class:`ConstantRelaxation`,
-:class:`Aitken`, :class:`IQNILS` (all subclasses of :class:`Acceleration`;
+:class:`Aitken`, :class:`IQNILS`, :class:`IQNIMVJ` (all subclasses of :class:`Acceleration`;
 quasi-Newton methods of :class:`BaseQNAcceleration`), :func:`make_acceleration`
 (from a config section), :class:`Convergence`, :class:`IterationLog`.
 """
 from .acceleration import (Acceleration, Aitken, BaseQNAcceleration, ConstantRelaxation,
-                           IQNILS, make_acceleration)
+                           IQNILS, IQNIMVJ, make_acceleration)
 from .convergence import (Convergence, CouplingDiverged, CouplingError,
                           CouplingNotConverged)
 from .layout import FieldLayout
@@ -21,6 +21,6 @@ from .participant import Participant
 from .scheme import CouplingScheme, StepReport
 
 __all__ = ["Participant", "CouplingScheme", "StepReport", "Acceleration",
-           "BaseQNAcceleration", "ConstantRelaxation", "Aitken", "IQNILS",
+           "BaseQNAcceleration", "ConstantRelaxation", "Aitken", "IQNILS", "IQNIMVJ",
            "make_acceleration", "Convergence", "IterationLog", "CouplingError",
            "CouplingDiverged", "CouplingNotConverged", "FieldLayout"]

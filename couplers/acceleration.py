@@ -3,10 +3,14 @@
 All accelerations share :class:`Acceleration`, which owns the per-step life
 cycle and the per-field scaling of the interface vector; quasi-Newton methods
 share :class:`BaseQNAcceleration` (difference matrices V, W, their economic
-QR factorisation, filtering, reuse of past steps), so a method such as
-IQN-ILS is only the small rule that turns the factorisation into an update
-(:class:`IQNILS`); IQN-IMVJ would be another such subclass (it would keep a
-multi-vector Jacobian across steps instead of reusing columns).
+QR factorisation, filtering, reuse of past steps), so a method is only the
+small rule that turns the factorisation into an update: :class:`IQNILS`
+(least squares over the kept columns) and :class:`IQNIMVJ` (an inverse
+Jacobian carried from step to step, updated from each step's columns).
+
+Constructors take every setting explicitly (no defaults here): the defaults
+live in the config schema (``partitioned/config.py``), and
+:func:`make_acceleration` passes a resolved config section on.
 
 Life cycle, driven by :class:`couplers.CouplingScheme` (one step = one time
 window)::
@@ -25,12 +29,13 @@ product is reduced over the communicator.
 """
 from __future__ import annotations
 
+import inspect
 import math
 
 import numpy as np
 
 from ._comm import Reducer
-from .qr import DistributedQR
+from .qr import HARD_DEPENDENCE, DistributedQR
 
 #: scale used for a field that is exactly zero and has a zero tolerance
 _TINY = 1e-300
@@ -41,7 +46,7 @@ _SCALINGS = ("residual", "value", "frozen", "none")
 class Acceleration:
     """Base class of all accelerations.
 
-    ``scaling`` ("residual" | "value" | "none") sets the per-field scaling
+    ``scaling`` ("residual" | "value" | "frozen" | "none") sets the per-field scaling
     applied before any dot product: at the first iteration of every step each
     field ``f`` gets the scale ``s_f = max(||r_f^0||, floor_f)`` ("residual")
     or ``max(||x̃_f^0||, floor_f)`` ("value"), fixed for the whole step, and
@@ -49,12 +54,14 @@ class Acceleration:
     relative_f·||x̃_f^0||)`` is the field's convergence threshold at the
     start of the step (below it the field's residual does not matter), so a
     near-zero field (tiny Darcy velocities) is never blown up and Pascals are
-    never mixed unscaled with metres per second.
+    never mixed unscaled with metres per second.  "frozen" takes the
+    "residual" scales of the run's first step and keeps them for every step
+    (a quasi-Newton model then stays valid across steps and is never rebuilt).
     """
 
     type_name = "base"
 
-    def __init__(self, scaling="none"):
+    def __init__(self, scaling):
         if scaling not in _SCALINGS:
             raise ValueError(f"scaling must be one of {_SCALINGS}, not {scaling!r}")
         self.scaling = scaling
@@ -74,11 +81,6 @@ class Acceleration:
         self.layout = layout
         self.reducer = reducer
         self.convergence = convergence
-
-    @property
-    def first_step(self) -> bool:
-        """True during the very first step of the run."""
-        return self._steps_begun <= 1
 
     def begin_step(self):
         self._steps_begun += 1
@@ -172,7 +174,7 @@ class ConstantRelaxation(Acceleration):
 
     type_name = "constant"
 
-    def __init__(self, omega=1.0):
+    def __init__(self, omega):
         super().__init__(scaling="none")
         self.omega = float(omega)
 
@@ -195,18 +197,18 @@ class Aitken(Acceleration):
     on the Stokes-Biot box: no convergence in 2000 iterations signed,
     ~175 iterations with the magnitude).
 
-    The first ω of the very first step is ``initial_omega``; the first ω of
+    The first ω of the very first step is ``omega``; the first ω of
     every later step is the last ω of the previous step, capped at
     ``max_omega``.
     """
 
     type_name = "aitken"
 
-    def __init__(self, initial_omega=0.5, max_omega=1.0, scaling="residual"):
+    def __init__(self, *, omega, max_omega, scaling):
         super().__init__(scaling=scaling)
-        if not (0 < abs(initial_omega) and max_omega > 0):
-            raise ValueError("Aitken needs initial_omega != 0 and max_omega > 0")
-        self.initial_omega = float(initial_omega)
+        if not (0 < abs(omega) and max_omega > 0):
+            raise ValueError("Aitken needs omega != 0 and max_omega > 0")
+        self.initial_omega = float(omega)
         self.max_omega = float(max_omega)
         self.omega = self._cap(self.initial_omega)
         self._prev_r = None
@@ -245,6 +247,80 @@ class Aitken(Acceleration):
         self.omega = float(d["omega"])
 
 
+class _Columns:
+    """The secant pairs ``(v_i, w_i)`` in QR order (0 = newest), stored in
+    preallocated column-major buffers (physical units).
+
+    A pair lives in a fixed slot from insertion to deletion (nothing is moved
+    when another column comes or goes); ``order`` maps logical index → slot.
+    Products ``W c`` run over the slots in use (``c`` scattered to them), so no
+    copy of W is made.  The buffers grow by doubling.
+    """
+
+    def __init__(self, n_local: int, capacity: int = 8):
+        self.n = n_local
+        self.V = np.zeros((n_local, capacity), order="F")
+        self.W = np.zeros((n_local, capacity), order="F")
+        self.step = np.zeros(capacity, dtype=np.int64)
+        self.serial = np.zeros(capacity, dtype=np.int64)
+        self.order = []          # logical index -> slot
+        self._free = list(range(capacity))
+        self._hw = 0             # 1 + highest slot in use
+
+    def __len__(self):
+        return len(self.order)
+
+    def _grow(self):
+        cap = self.V.shape[1]
+        for name in ("V", "W"):
+            new = np.zeros((self.n, 2 * cap), order="F")
+            new[:, :cap] = getattr(self, name)
+            setattr(self, name, new)
+        for name in ("step", "serial"):
+            new = np.zeros(2 * cap, dtype=np.int64)
+            new[:cap] = getattr(self, name)
+            setattr(self, name, new)
+        self._free.extend(range(cap, 2 * cap))
+
+    def add_front(self, v, w, step, serial):
+        if not self._free:
+            self._grow()
+        self._free.sort()
+        s = self._free.pop(0)    # lowest free slot keeps the products short
+        self.V[:, s], self.W[:, s] = v, w
+        self.step[s], self.serial[s] = step, serial
+        self.order.insert(0, s)
+        self._hw = max(self._hw, s + 1)
+
+    def remove(self, i):
+        s = self.order.pop(i)
+        self._free.append(s)
+        if s + 1 == self._hw:
+            used = self.order
+            self._hw = (max(used) + 1) if used else 0
+
+    def pop_back(self):
+        self.remove(len(self.order) - 1)
+
+    def v(self, i):
+        return self.V[:, self.order[i]]
+
+    def times(self, which, c):
+        """``V c`` or ``W c`` (``which`` = "V" | "W"), ``c`` in logical order."""
+        full = np.zeros(self._hw)
+        full[self.order] = c
+        return getattr(self, which)[:, :self._hw] @ full
+
+    def matrix(self, which):
+        """A copy of V or W with its columns in logical order."""
+        return getattr(self, which)[:, self.order]
+
+    def rows(self):
+        """The pairs as a list of dicts (logical order): restart state."""
+        return [{"v": self.V[:, s].copy(), "w": self.W[:, s].copy(),
+                 "step": int(self.step[s]), "serial": int(self.serial[s])} for s in self.order]
+
+
 class BaseQNAcceleration(Acceleration):
     """Common machinery of the interface quasi-Newton methods.
 
@@ -252,41 +328,57 @@ class BaseQNAcceleration(Acceleration):
     x̃_k - x̃_{k-1}`` (differences of the participants' outputs) are
     collected from the current step and the last ``reuse`` steps (stored in
     physical units).  The least squares works on the scaled ``V`` (see
-    :class:`Acceleration`), whose economic QR is rebuilt from the stored
-    columns at the first iteration of each step (newest column first, so a
-    filter prefers recent information) and updated by insertion/deletion
-    during the step.
+    :class:`Acceleration`), whose economic QR keeps the newest column first
+    (:class:`couplers.qr.DistributedQR`).  It is rebuilt from the stored
+    columns, newest first, when the scaling changes (first iteration of each
+    step unless the scaling is "frozen"); otherwise each new column is
+    inserted at the front and old columns are deleted by Givens rotations.
 
-    Filters: ``"QR2"`` drops a new column whose part orthogonal to the kept
-    ones is below ``filter_threshold`` × its norm; ``"QR1"`` drops columns
-    with ``|R_ii| < filter_threshold·||R||_F``; ``"none"`` only drops columns
-    that are numerically dependent (ratio < 1e-13).  Beyond ``max_columns``
-    the oldest columns are dropped.
+    Filters (Haelterman, Bogaers, Scheufele, Uekermann, Mehl 2016; preCICE's
+    QR filters).  The newest column is never the one dropped: it carries the
+    most recent information about the interface map; the filters delete
+    *old* columns that the newer ones have made (nearly) dependent:
 
-    With no column available (the first iteration of the very first step,
-    and of every step when ``reuse=0``), constant relaxation with
-    ``initial_omega`` is used.
+    * ``"QR2"``: column i is kept if its part orthogonal to the newer kept
+      columns is at least ``filter_threshold`` × its norm; the factorisation
+      is rebuilt newest-first from the stored columns at every iteration
+      (preCICE's QR2Filter; O(n m²) per iteration).
+    * ``"QR3"``: the same column set, at O(n m) per iteration: the new
+      column goes to the front incrementally, then the first old column with
+      ``|R_ii| < filter_threshold · ||v_i||`` is deleted, and the test goes on
+      from there (deleting a column can only raise the later ``|R_jj|``, so
+      this is exactly QR2's sequential rule; preCICE's QR3Filter rebuilds
+      instead once such a column exists).
+    * ``"QR1"``: deletes old columns with ``|R_ii| < filter_threshold·||R||_F``.
+    * ``"none"``: deletes only old columns that are numerically dependent
+      (ratio < 1e-13).
+
+    Deleted columns are counted as ``qn_filtered`` in the coupling log;
+    beyond ``max_columns`` the oldest columns are dropped (``qn_dropped``).
+    With no model available (the first iteration of the very first step,
+    and of every step when ``reuse=0``), constant relaxation with ``omega``
+    is used.
 
     Subclasses implement :meth:`qn_update`.
     """
 
     type_name = "qn-base"
+    FILTERS = ("QR1", "QR2", "QR3", "none")
 
-    def __init__(self, initial_omega=0.5, reuse=0, max_columns=50, filter="QR2",
-                 filter_threshold=1e-2, scaling="residual"):
+    def __init__(self, *, omega, reuse, max_columns, filter, filter_threshold, scaling):
         super().__init__(scaling=scaling)
-        if filter not in ("QR1", "QR2", "none"):
-            raise ValueError(f"filter must be 'QR1', 'QR2' or 'none', not {filter!r}")
+        if filter not in self.FILTERS:
+            raise ValueError(f"filter must be one of {self.FILTERS}, not {filter!r}")
         if reuse < 0 or max_columns < 1:
             raise ValueError("need reuse >= 0 and max_columns >= 1")
-        self.initial_omega = float(initial_omega)
+        if not filter_threshold > 0:
+            raise ValueError("filter_threshold must be > 0")
+        self.initial_omega = float(omega)
         self.reuse = int(reuse)
         self.max_columns = int(max_columns)
         self.filter = filter
         self.filter_threshold = float(filter_threshold)
-        # column store, in the order of the QR columns: dicts with
-        # v, w (local arrays, physical units), step (index of the step), serial
-        self._cols = []
+        self._cols = None
         self._serial = 0            # creation counter (age of a column)
         self._qr = None
         self._prev_r = self._prev_xt = None
@@ -300,40 +392,51 @@ class BaseQNAcceleration(Acceleration):
     def bind(self, layout, reducer, convergence=None):
         super().bind(layout, reducer, convergence)
         self._qr = DistributedQR(layout.size, reducer)
+        self._cols = _Columns(layout.size)
 
     # ----------------------------------------------------------- columns
-    def _insert(self, col) -> bool:
-        thr = self.filter_threshold if self.filter == "QR2" else 0.0
-        if not self._qr.append(self.scaled(col["v"]), thr):
-            self._it_filtered += 1
-            return False
-        self._cols.append(col)
-        if self.filter == "QR1":
-            while True:
-                k = self._qr.qr1_candidate(self.filter_threshold)
-                if k is None:
-                    break
-                self._qr.delete(k)
-                del self._cols[k]
+    def _delete(self, i, counter):
+        self._qr.delete(i)
+        self._cols.remove(i)
+        setattr(self, counter, getattr(self, counter) + 1)
+
+    def _rebuild(self):
+        """Factorise the stored columns newest-first, dropping the dependent ones."""
+        thr = self.filter_threshold if self.filter in ("QR2", "QR3") else 0.0
+        self._qr.reset(self.layout.size)
+        i = 0
+        while i < len(self._cols):
+            if self._qr.append(self.scaled(self._cols.v(i)), thr):
+                i += 1
+            else:
+                self._cols.remove(i)
                 self._it_filtered += 1
-        return True
+        if self.filter == "QR1":
+            self._delete_dependent()
+
+    def _delete_dependent(self):
+        """Delete old columns that fail the filter, from the newest one on."""
+        mode = "matrix" if self.filter == "QR1" else "column"
+        thr = HARD_DEPENDENCE if self.filter == "none" else self.filter_threshold
+        k = self._qr.first_dependent(thr, 1, mode)
+        while k is not None:
+            self._delete(k, "_it_filtered")
+            k = self._qr.first_dependent(thr, k, mode)
+
+    def _insert_newest(self):
+        """Bring the column just stored at logical 0 into the factorisation."""
+        if self.filter == "QR2" or not self._qr.insert_front(self.scaled(self._cols.v(0))):
+            # QR2 by definition, or the new column lies in the span of the old
+            # ones to round-off: rebuild newest-first, which deletes an old one
+            self._rebuild()
+        else:
+            self._delete_dependent()
 
     def _drop_oldest(self):
         while len(self._cols) > self.max_columns:
-            k = min(range(len(self._cols)), key=lambda i: self._cols[i]["serial"])
-            self._qr.delete(k)
-            del self._cols[k]
+            self._qr.pop_back()
+            self._cols.pop_back()
             self._it_dropped += 1
-
-    def _rebuild(self):
-        stored = sorted(self._cols, key=lambda c: -c["serial"])  # newest first
-        self._cols = []
-        self._qr.reset(self.layout.size)
-        for col in stored:
-            if len(self._cols) >= self.max_columns:
-                self._it_dropped += 1
-                continue
-            self._insert(col)
 
     @property
     def columns(self) -> int:
@@ -343,16 +446,12 @@ class BaseQNAcceleration(Acceleration):
     # -------------------------------------------------------- life cycle
     def begin_step(self):
         super().begin_step()
-        step = self._steps_begun - 1
-        if self.scaling == "frozen":
-            # the scaled model stays valid: drop expired columns from the QR
-            # instead of rebuilding it (the cost that grows with the columns)
-            for k in reversed(range(len(self._cols))):
-                if self._cols[k]["step"] < step - self.reuse:
-                    self._qr.delete(k)
-                    del self._cols[k]
-        else:
-            self._cols = [c for c in self._cols if c["step"] >= step - self.reuse]
+        oldest = self._steps_begun - 1 - self.reuse
+        # columns are ordered by age, so the expired ones are the last: a
+        # truncation of the factorisation (with frozen scaling it stays valid)
+        while len(self._cols) and self._cols.step[self._cols.order[-1]] < oldest:
+            self._qr.pop_back()
+            self._cols.pop_back()
         self._prev_r = self._prev_xt = None
 
     def observe(self, x, xt, r):
@@ -360,36 +459,44 @@ class BaseQNAcceleration(Acceleration):
         super().observe(x, xt, r)
         self._it_filtered = 0
         self._it_dropped = 0
+        if not first:
+            self._cols.add_front(r - self._prev_r, xt - self._prev_xt,
+                                 self._steps_begun - 1, self._serial)
+            self._serial += 1
         if self._rescaled:
             self._rebuild()     # new scaling of this step (or of a late field)
-        if not first:
-            col = {"v": r - self._prev_r, "w": xt - self._prev_xt,
-                   "step": self._steps_begun - 1, "serial": self._serial}
-            self._serial += 1
-            if self._insert(col):
-                self._drop_oldest()
+        elif not first:
+            self._insert_newest()
+        self._drop_oldest()
         self.total_filtered += self._it_filtered
         self.total_dropped += self._it_dropped
         self._prev_r, self._prev_xt = r.copy(), xt.copy()
         self._last_used = 0
         self._last_omega = math.nan
 
+    def _has_model(self) -> bool:
+        return len(self._cols) > 0
+
     def update(self):
         self._last_used = len(self._cols)
-        if not self._cols:
+        if not self._has_model():
             self._last_omega = self.initial_omega
             return self._x + self.initial_omega * self._r
         self._last_omega = math.nan
         return self.qn_update(self._x, self._xt, self._r)
 
     def qn_update(self, x, xt, r) -> np.ndarray:
-        """The quasi-Newton iterate from the current model (``self._qr`` of the
-        scaled V, ``self.W()``); implemented by the concrete method."""
+        """The quasi-Newton iterate from the current model; implemented by
+        the concrete method."""
         raise NotImplementedError
 
+    def _least_squares(self, r) -> np.ndarray:
+        """``c = argmin ||D (V c + r)||`` (D: the scaling) from the QR."""
+        return self._qr.solve(-self._qr.project(self.scaled(r)))
+
     def W(self) -> np.ndarray:
-        """Local rows of W, columns in QR order (physical units)."""
-        return np.column_stack([c["w"] for c in self._cols])
+        """Local rows of W, columns in QR order (physical units; a copy)."""
+        return self._cols.matrix("W")
 
     def info(self):
         return {"omega": self._last_omega, "qn_used": self._last_used,
@@ -398,91 +505,188 @@ class BaseQNAcceleration(Acceleration):
     # ------------------------------------------------------------ state
     def state_dict(self):
         d = super().state_dict()
-        d.update(cols=[{"v": c["v"].copy(), "w": c["w"].copy(), "step": c["step"],
-                        "serial": c["serial"]} for c in self._cols],
-                 serial=self._serial, total_filtered=self.total_filtered,
-                 total_dropped=self.total_dropped)
+        d.update(cols=self._cols.rows(), serial=self._serial,
+                 total_filtered=self.total_filtered, total_dropped=self.total_dropped)
         if self.scaling == "frozen":  # the factors themselves: rebuilding rounds differently
             d.update(Q=self._qr.Q.copy(), R=self._qr.R.copy())
         return d
 
     def load_state_dict(self, d):
         super().load_state_dict(d)
-        self._cols = [{"v": np.array(c["v"], dtype=np.float64),
-                       "w": np.array(c["w"], dtype=np.float64),
-                       "step": int(c["step"]), "serial": int(c["serial"])} for c in d["cols"]]
-        if self.layout is not None:
-            for c in self._cols:
-                if c["v"].size != self.layout.size:
-                    raise ValueError("stored QN columns do not match the interface size")
+        self._cols = _Columns(self.layout.size if self.layout is not None else 0)
+        for c in reversed(d["cols"]):
+            v = np.array(c["v"], dtype=np.float64)
+            if self.layout is not None and v.size != self.layout.size:
+                raise ValueError("stored QN columns do not match the interface size")
+            self._cols.add_front(v, np.array(c["w"], dtype=np.float64),
+                                 int(c["step"]), int(c["serial"]))
         self._serial = int(d["serial"])
         self.total_filtered = int(d["total_filtered"])
         self.total_dropped = int(d["total_dropped"])
         if "Q" in d:   # frozen scaling: the model continues as it was
-            self._qr.Q, self._qr.R = np.array(d["Q"]), np.array(d["R"])
-        # otherwise Q, R are rebuilt at the next step's first iteration (new scales)
+            self._qr.set_factors(d["Q"], d["R"])
+        else:          # rebuilt at the next step's first iteration (new scales)
+            self._qr.reset()
 
 
 class IQNILS(BaseQNAcceleration):
     """Interface quasi-Newton with an inverse Jacobian from least squares
     (IQN-ILS, Degroote et al. 2009).
 
-    ``c = argmin ||D⁻¹(V c + r_k)||`` via the QR of the scaled ``V``, then
+    ``c = argmin ||D(V c + r_k)||`` via the QR of the scaled ``V``, then
     ``x_{k+1} = x̃_k + W c``.
 
-    Parameters: ``initial_omega`` (relaxation when no column exists),
-    ``reuse`` (q, number of past steps whose columns are kept),
-    ``max_columns``, ``filter`` ("QR2" | "QR1" | "none"), ``filter_threshold``
-    (relative), ``scaling`` ("residual" | "value" | "none").
+    Parameters: ``omega`` (relaxation when no column exists), ``reuse`` (q,
+    number of past steps whose columns are kept), ``max_columns``, ``filter``
+    ("QR1" | "QR2" | "QR3" | "none"), ``filter_threshold`` (relative),
+    ``scaling`` ("residual" | "value" | "frozen" | "none").
     """
 
     type_name = "iqn-ils"
 
     def qn_update(self, x, xt, r):
-        b = self._qr.project(self.scaled(r))
-        c = self._qr.solve(-b)
-        return xt + self.W() @ c
+        return xt + self._cols.times("W", self._least_squares(r))
+
+
+class IQNIMVJ(BaseQNAcceleration):
+    """Interface quasi-Newton with a multi-vector inverse Jacobian (IQN-IMVJ;
+    Lindner, Mehl, Uekermann 2017; preCICE's IQNIMVJAcceleration).
+
+    An approximation ``J`` of ``∂x̃/∂r`` is carried from step to step.  In a
+    step, with ``c = argmin ||D(V c + r_k)||`` from the step's columns (and
+    those of ``reuse`` past steps, 0 by default: J holds the past)::
+
+        x_{k+1} = x̃_k + W c − J_prev (r_k + V c)
+
+    i.e. the least-squares update on the span of V and the previous steps'
+    Jacobian on the rest; at the end of the step ``J ← J_prev + (W − J_prev
+    V) Z`` with ``Z = (D V)⁺ D`` (so ``J V = W``: the secant equations of the
+    step hold).  The first iteration of a step uses ``x = x̃ − J_prev r``.
+
+    ``restart``:
+
+    * ``"none"``: J is an explicit dense matrix (local rows × all interface
+      values): memory quadratic in the interface size, each application one
+      matrix–vector product.
+    * ``"RS-LS"``: J is kept as the sum of the steps' rank-m terms ``W̃_i Z_i``
+      (never formed); after ``chunk_size`` steps the sum is replaced by the
+      least-squares term ``W Z`` of the columns then kept (this step's and
+      those of ``reuse`` past steps), so memory stays linear in the interface
+      size.
+    """
+
+    type_name = "iqn-imvj"
+    RESTARTS = ("none", "RS-LS")
+
+    def __init__(self, *, omega, reuse, max_columns, filter, filter_threshold, scaling,
+                 restart, chunk_size):
+        super().__init__(omega=omega, reuse=reuse, max_columns=max_columns, filter=filter,
+                         filter_threshold=filter_threshold, scaling=scaling)
+        if restart not in self.RESTARTS:
+            raise ValueError(f"restart must be one of {self.RESTARTS}, not {restart!r}")
+        if chunk_size < 1:
+            raise ValueError("chunk_size must be >= 1")
+        self.restart = restart
+        self.chunk_size = int(chunk_size)
+        self._J = None           # explicit: local rows x all values
+        self._chunks = []        # RS-LS: [(W̃_i local rows x m_i, Z_i m_i x local rows)]
+        self._offset = self._total = 0
+
+    def bind(self, layout, reducer, convergence=None):
+        super().bind(layout, reducer, convergence)
+        sizes = np.zeros(reducer.size)
+        sizes[reducer.rank] = layout.size
+        sizes = reducer.sum(sizes).astype(np.int64)
+        self._offset, self._total = int(sizes[:reducer.rank].sum()), int(sizes.sum())
+
+    def _gather(self, a):
+        """All rows of a row-distributed array on every rank."""
+        full = np.zeros((self._total,) + a.shape[1:])
+        full[self._offset:self._offset + a.shape[0]] = a
+        return self.reducer.sum(full)
+
+    def _apply_jacobian(self, y):
+        """``J_prev y`` for a vector or a matrix of local rows."""
+        if self.restart == "none":
+            return self._J @ self._gather(y)
+        out = np.zeros(y.shape)
+        for Wt, Z in self._chunks:
+            out += Wt @ self.reducer.sum(Z @ y)
+        return out
+
+    def _has_model(self):
+        return super()._has_model() or self._J is not None or bool(self._chunks)
+
+    def qn_update(self, x, xt, r):
+        jac = self._J is not None or bool(self._chunks)
+        if len(self._cols) == 0:
+            return xt - self._apply_jacobian(r)
+        c = self._least_squares(r)
+        xn = xt + self._cols.times("W", c)
+        if jac:
+            xn -= self._apply_jacobian(r + self._cols.times("V", c))
+        return xn
+
+    def end_step(self, converged):
+        if len(self._cols) == 0:
+            return
+        # Z = R^-1 Q^T D: (D V)^+ D, local columns
+        Z = self._qr.solve((self._qr.Q * self._inv_scale[:, None]).T)
+        W = self._cols.matrix("W")
+        has_jac = self._J is not None or bool(self._chunks)
+        Wt = W - self._apply_jacobian(self._cols.matrix("V")) if has_jac else W
+        if self.restart == "none":
+            if self._J is None:
+                self._J = np.zeros((self.layout.size, self._total))
+            self._J += Wt @ self._gather(Z.T).T
+        elif len(self._chunks) + 1 > self.chunk_size:
+            self._chunks = [(W, Z)]     # RS-LS restart: the least squares of the kept columns
+        else:
+            self._chunks.append((Wt, Z))
+
+    def state_dict(self):
+        d = super().state_dict()
+        d.update(J=None if self._J is None else self._J.copy(),
+                 chunks=[(Wt.copy(), Z.copy()) for Wt, Z in self._chunks])
+        return d
+
+    def load_state_dict(self, d):
+        super().load_state_dict(d)
+        self._J = None if d["J"] is None else np.array(d["J"], dtype=np.float64)
+        self._chunks = [(np.array(Wt, dtype=np.float64), np.array(Z, dtype=np.float64))
+                        for Wt, Z in d["chunks"]]
 
 
 # ------------------------------------------------------------------ factory
-_KEYS = {"type", "omega", "max_omega", "reuse", "max_columns", "filter",
-         "filter_threshold", "scaling"}
-ALLOWED_KEYS = {
-    "constant": {"type", "omega"},
-    "aitken": {"type", "omega", "max_omega", "scaling"},
-    "iqn-ils": {"type", "omega", "reuse", "max_columns", "filter", "filter_threshold",
-                "scaling"},
+#: acceleration type -> class; its constructor's keyword names are the config
+#: keys of that type (``partitioned/config.py`` declares them with defaults)
+ACCELERATIONS = {
+    "constant": ConstantRelaxation,
+    "aitken": Aitken,
+    "iqn-ils": IQNILS,
+    "iqn-imvj": IQNIMVJ,
 }
 
 
-def make_acceleration(cfg: dict) -> Acceleration:
-    """Build an acceleration from a config section.
+def keys_of(kind: str) -> list:
+    """The config keys of acceleration type ``kind`` (besides ``type``)."""
+    return list(inspect.signature(ACCELERATIONS[kind]).parameters)
 
-    Keys: ``type`` ("constant" | "aitken" | "iqn-ils"), ``omega`` (constant
-    ω, or initial ω of Aitken/IQN-ILS), ``max_omega`` (Aitken), ``reuse``,
-    ``max_columns``, ``filter``, ``filter_threshold``, ``scaling``.  Unknown
-    keys, or keys that do not apply to the type, raise ``ValueError``.
-    """
+
+def make_acceleration(cfg: dict) -> Acceleration:
+    """Build an acceleration from a resolved config section: ``type`` and
+    every key of that type (see :func:`keys_of`), nothing else.  A missing
+    key, or one that does not apply to the type, raises ``ValueError``."""
     cfg = dict(cfg)
-    unknown = sorted(set(cfg) - _KEYS)
-    if unknown:
-        raise ValueError(f"unknown acceleration key(s) {unknown}; allowed: {sorted(_KEYS)}")
-    kind = str(cfg.get("type", "")).lower()
-    if kind not in ALLOWED_KEYS:
-        raise ValueError(f"acceleration type must be one of {sorted(ALLOWED_KEYS)}, "
-                         f"not {cfg.get('type')!r}")
-    bad = sorted(set(cfg) - ALLOWED_KEYS[kind])
-    if bad:
-        raise ValueError(f"key(s) {bad} do not apply to acceleration type {kind!r}")
-    if kind == "constant":
-        return ConstantRelaxation(omega=cfg.get("omega", 1.0))
-    if kind == "aitken":
-        kw = {"initial_omega": cfg.get("omega", 0.5), "max_omega": cfg.get("max_omega", 1.0)}
-        if "scaling" in cfg:
-            kw["scaling"] = cfg["scaling"]
-        return Aitken(**kw)
-    kw = {"initial_omega": cfg.get("omega", 0.5)}
-    for k in ("reuse", "max_columns", "filter", "filter_threshold", "scaling"):
-        if k in cfg:
-            kw[k] = cfg[k]
-    return IQNILS(**kw)
+    kind = cfg.pop("type", None)
+    if kind not in ACCELERATIONS:
+        raise ValueError(f"acceleration type must be one of {sorted(ACCELERATIONS)}, "
+                         f"not {kind!r}")
+    keys = keys_of(kind)
+    bad = sorted(set(cfg) - set(keys))
+    missing = [k for k in keys if k not in cfg]
+    if bad or missing:
+        raise ValueError(f"acceleration type {kind!r} takes the keys {keys}"
+                         + (f"; {bad} do not apply to it" if bad else "")
+                         + (f"; missing {missing}" if missing else ""))
+    return ACCELERATIONS[kind](**cfg)

@@ -80,13 +80,25 @@ class Convergence:
     raises :class:`CouplingNotConverged`; ``"warn"`` logs a warning (logger
     ``couplers``) and accepts the last iterate.
 
-    Divergence: a field's residual norm beyond ``divergence_factor`` × its
-    first residual norm of the step (or × its absolute tolerance, if larger)
-    raises :class:`CouplingDiverged`.
+    Divergence (raises :class:`CouplingDiverged`): a field's residual norm
+    is NaN/Inf, or it has *grown in each of the last* ``divergence_window``
+    iterations while beyond ``divergence_factor`` × its first significant
+    residual norm of the step (or × its absolute tolerance, if larger).
+    Size alone is no sign of divergence for a quasi-Newton method: while its
+    model is incomplete, every newly found unstable mode makes the residual
+    jump and the following iterations bring it down again (IQN-ILS with 100
+    columns on the spinal segment at the seed's parameters climbs in such
+    saw-teeth to 2.5e14 × its first residual, stays beyond 1e6 × for about
+    100 iterations, and converges at iteration 283; its longest run of
+    consecutive growth is 4 iterations; preCICE's run on the same map passes
+    interface values of 1e11 on its way to 1e4).  A diverging fixed-point
+    iteration amplifies its dominant mode in every iteration, so it trips the
+    rule ``divergence_window`` iterations after crossing the bound, or sooner
+    by overflowing to Inf.
     """
 
     def __init__(self, relative=1e-6, absolute=0.0, min_iterations=1, max_iterations=50,
-                 on_max_iterations="error", divergence_factor=1e6):
+                 on_max_iterations="error", divergence_factor=1e6, divergence_window=10):
         if on_max_iterations not in ("error", "warn"):
             raise ValueError(f"on_max_iterations must be 'error' or 'warn', "
                              f"not {on_max_iterations!r}")
@@ -94,12 +106,17 @@ class Convergence:
             raise ValueError("need 1 <= min_iterations <= max_iterations")
         if not divergence_factor > 1:
             raise ValueError("divergence_factor must be > 1")
+        if int(divergence_window) < 1:
+            raise ValueError("divergence_window must be >= 1")
         self.relative = relative
         self.absolute = absolute
         self.min_iterations = int(min_iterations)
         self.max_iterations = int(max_iterations)
         self.on_max_iterations = on_max_iterations
         self.divergence_factor = float(divergence_factor)
+        self.divergence_window = int(divergence_window)
+        self._growth = {}    # field -> consecutive growing iterations beyond the bound
+        self._last = {}      # field -> residual norm of the previous iteration
         self._rel = None
         self._abs = None
 
@@ -130,14 +147,25 @@ class Convergence:
         th = self.thresholds(xt_norms)
         return {f: bool(r_norms[f] <= th[f]) for f in r_norms}
 
+    def begin_step(self):
+        """Forget the divergence history (call at the start of every step)."""
+        self._growth = {}
+        self._last = {}
+
     def diverged_field(self, r_norms, first_norms):
-        """First field whose residual is non-finite or grew past the bound, else None."""
+        """First field whose residual is non-finite, or has grown beyond the
+        bound in ``divergence_window`` consecutive calls of this step; else None."""
         for f, r in r_norms.items():
             if not math.isfinite(r):
                 return f
             # the absolute floor keeps a field that starts at round-off (e.g.
             # a Darcy velocity of 1e-18 m/s) from tripping the bound on noise
             base = max(first_norms[f], self._abs[f])
-            if base > 0 and r > self.divergence_factor * base:
+            growing = (base > 0 and r > self.divergence_factor * base
+                       and r > self._last.get(f, math.inf))
+            self._growth[f] = self._growth.get(f, 0) + 1 if growing else 0
+            self._last[f] = r
+        for f, n in self._growth.items():
+            if n >= self.divergence_window:
                 return f
         return None

@@ -253,6 +253,7 @@ class CouplingScheme:
             if p.on_step_begin is not None:
                 p.on_step_begin(step, time)
         acc.begin_step()
+        conv.begin_step()
         x_n = lay.pack(self._values)      # last step's converged values
         x = x_n.copy()
         if self.extrapolation == 1 and self._previous_x is not None:
@@ -294,7 +295,8 @@ class CouplingScheme:
                     raise CouplingDiverged(
                         f"coupling diverged in step {step}, iteration {k}: residual of "
                         f"field {bad!r} is {nr[bad]:.3e} (first significant residual of the step "
-                        f"{first[bad]:.3e}, bound factor {conv.divergence_factor:g})",
+                        f"{first[bad]:.3e}, bound factor {conv.divergence_factor:g}; grown in "
+                        f"each of the last {conv.divergence_window} iterations)",
                         step=step, iteration=k, field=bad, residuals=nr)
                 acc.observe(x, xt, r)
                 done = all(conv.field_converged(nr, nxt).values())

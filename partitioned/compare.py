@@ -18,6 +18,7 @@ import numpy as np
 from mpi4py import MPI
 
 from partitioned import compat
+from partitioned.config import with_acceleration
 from partitioned.timeloop import make_solver, steps_of
 
 
@@ -44,7 +45,7 @@ def variant_config(cfg: dict, kind: str, scheme: str | None = None,
     if scheme:
         sol["scheme"] = scheme
     if acceleration:
-        sol["acceleration"].update(acceleration)
+        sol["acceleration"] = with_acceleration(sol["acceleration"], acceleration)
     if relative_tolerance is not None:
         sol["relative_tolerance"] = relative_tolerance
     if max_iterations is not None:

@@ -147,6 +147,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                  choices=("error", "warn")),
         "divergence_factor": Key(NUMBER, 1e6, "residual growth over the step's first "
                                  "residual taken as divergence", check=lambda v: None if v > 1 else "must be > 1"),
+        "divergence_window": Key((int,), 10, "divergence needs the residual beyond the bound to "
+                                 "grow in this many consecutive iterations (a quasi-Newton "
+                                 "transient is not divergence)", check=_positive),
         "acceleration": Key((dict,), {}, "acceleration section (type, omega, ...)"),
         "petsc_options": Key((dict,), {}, "PETSc options passed to every subsolver's KSP"),
     },
@@ -158,21 +161,82 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
 }
 
-ACCELERATION_SCHEMA: dict[str, Key] = {
-    "type": Key((str,), "iqn-ils", "acceleration", choices=("constant", "aitken", "iqn-ils")),
-    "omega": Key(NUMBER, 0.5, "constant relaxation factor, Aitken's first factor, "
-                 "IQN-ILS's first-iteration relaxation", check=lambda v: None if 0 < v <= 2 else "must lie in (0, 2]"),
-    "max_omega": Key(NUMBER, 1.0, "bound on Aitken's factor", check=_positive),
-    "reuse": Key((int,), 8, "IQN-ILS: past steps whose columns are reused (q)", check=_non_negative),
-    "max_columns": Key((int,), 100, "IQN-ILS: cap on the columns kept", check=_positive),
-    "filter": Key((str,), "QR2", "IQN-ILS: filter of nearly dependent columns",
-                  choices=("QR1", "QR2", "none")),
-    "filter_threshold": Key(NUMBER, 1e-2, "IQN-ILS: filter threshold (relative)", check=_positive),
-    "scaling": Key((str,), "residual", "per-field scaling of the interface vector: by each step's "
-                   "first residual or value, or by the run's first residual kept for every step "
-                   "(frozen: the QN model is then never rebuilt)",
-                   choices=("residual", "value", "frozen", "none")),
+def _omega_range(v):
+    return None if 0 < v <= 2 else "must lie in (0, 2]"
+
+
+_SCALING = Key((str,), "residual", "per-field scaling of the interface vector: by each step's "
+               "first residual or value, or by the run's first residual kept for every step "
+               "(frozen: a quasi-Newton model is then never rebuilt)",
+               choices=("residual", "value", "frozen", "none"))
+_QN_KEYS = {
+    "omega": Key(NUMBER, 0.5, "relaxation factor of an iteration without a quasi-Newton model",
+                 check=_omega_range),
+    "reuse": Key((int,), 8, "past steps whose columns are reused (q)", check=_non_negative),
+    "max_columns": Key((int,), 100, "cap on the columns kept (the oldest go first)",
+                       check=_positive),
+    "filter": Key((str,), "QR3", "filter deleting old columns made dependent by newer ones "
+                  "(QR2 = QR3's column set, rebuilt every iteration)",
+                  choices=("QR1", "QR2", "QR3", "none")),
+    "filter_threshold": Key(NUMBER, 1e-2, "filter threshold (relative)", check=_positive),
+    "scaling": _SCALING,
 }
+
+#: acceleration type -> its keys (besides ``type``), the one place their
+#: defaults live; couplers.make_acceleration takes exactly these keys.  A key
+#: given for a type that does not have it is an error naming the type's keys.
+ACCELERATION_SCHEMA: dict[str, dict[str, Key]] = {
+    "constant": {
+        "omega": Key(NUMBER, 0.5, "constant relaxation factor", check=_omega_range),
+    },
+    "aitken": {
+        "omega": Key(NUMBER, 0.5, "first relaxation factor", check=_omega_range),
+        "max_omega": Key(NUMBER, 1.0, "bound on the factor", check=_positive),
+        "scaling": _SCALING,
+    },
+    "iqn-ils": dict(_QN_KEYS),
+    "iqn-imvj": {
+        **_QN_KEYS,
+        "reuse": Key((int,), 0, "past steps whose columns enter each step's least squares "
+                     "(the Jacobian carries the past)", check=_non_negative),
+        "restart": Key((str,), "none", "none: explicit inverse Jacobian (memory quadratic in "
+                       "the interface size); RS-LS: kept as per-step terms, restarted from the "
+                       "least squares every chunk_size steps (memory linear)",
+                       choices=("none", "RS-LS")),
+        "chunk_size": Key((int,), 8, "RS-LS: steps between restarts", check=_positive),
+    },
+}
+ACCELERATION_TYPE = Key((str,), "iqn-ils", "acceleration", choices=tuple(ACCELERATION_SCHEMA))
+
+
+def _fill_acceleration(given: dict) -> dict:
+    """Resolve [solver.acceleration]: the type, then that type's keys only."""
+    where = "solver.acceleration"
+    if not isinstance(given, dict):
+        raise ConfigError(f"[{where}] must be a table")
+    kind = given.get("type", ACCELERATION_TYPE.default)
+    _check_value(f"{where}.type", ACCELERATION_TYPE, kind)
+    keys = ACCELERATION_SCHEMA[kind]
+    every = {k for table in ACCELERATION_SCHEMA.values() for k in table}
+    for name in given:
+        if name == "type" or name in keys:
+            continue
+        if name in every:
+            raise ConfigError(f"{where}.{name} does not apply to acceleration type {kind!r}; "
+                              f"its keys are: {', '.join(keys)}")
+        raise ConfigError(f"unknown key {where}.{name}" + _nearest(name, every | {"type"}))
+    out = _fill_section(where, keys, {k: v for k, v in given.items() if k != "type"})
+    return {"type": kind, **out}
+
+
+def with_acceleration(section: dict, changes: dict) -> dict:
+    """The resolved acceleration section ``section`` changed by ``changes``
+    (e.g. another type): its keys that the resulting type also has are kept."""
+    kind = changes.get("type", section["type"])
+    keep = {k: v for k, v in section.items() if k in ACCELERATION_SCHEMA.get(kind, {})}
+    return _fill_acceleration({**keep, **changes, "type": kind})
+
+
 ABSOLUTE_TOLERANCE_DEFAULTS = {"pressure": 1e-8, "velocity": 1e-14, "force": 1e-12,
                                "flow_rate": 1e-16}
 
@@ -240,8 +304,7 @@ def validate(raw: dict) -> dict:
             raise ConfigError(f"unknown section [{section}]" + _nearest(section, SCHEMA))
     cfg = {section: _fill_section(section, schema, raw.get(section, {}))
            for section, schema in SCHEMA.items()}
-    cfg["solver"]["acceleration"] = _fill_section(
-        "solver.acceleration", ACCELERATION_SCHEMA, cfg["solver"]["acceleration"])
+    cfg["solver"]["acceleration"] = _fill_acceleration(cfg["solver"]["acceleration"])
     tol = cfg["solver"]["absolute_tolerance"]
     for kind, value in tol.items():
         if kind not in ABSOLUTE_TOLERANCE_DEFAULTS:

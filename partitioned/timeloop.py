@@ -23,10 +23,8 @@ from partitioned.outputs import (FieldWriter, QuantityRecorder, plot_quantities,
 def make_scheme_factory(cfg: dict, log_path: Path | None):
     """The coupling scheme of ``[solver]`` for given participants."""
     from couplers import Convergence, CouplingScheme, IterationLog, make_acceleration
-    from couplers.acceleration import ALLOWED_KEYS
     sol = cfg["solver"]
-    acc_cfg = sol["acceleration"]
-    acc_cfg = {k: v for k, v in acc_cfg.items() if k in ALLOWED_KEYS[acc_cfg["type"]]}
+    acc_cfg = sol["acceleration"]  # the type's keys only (config validation)
 
     def factory(participants, initial):
         fields = {f for p in participants for f in p.writes}
@@ -34,7 +32,8 @@ def make_scheme_factory(cfg: dict, log_path: Path | None):
         conv = Convergence(relative=sol["relative_tolerance"], absolute=absolute,
                            min_iterations=sol["min_iterations"], max_iterations=sol["max_iterations"],
                            on_max_iterations=sol["on_max_iterations"],
-                           divergence_factor=sol["divergence_factor"])
+                           divergence_factor=sol["divergence_factor"],
+                           divergence_window=sol["divergence_window"])
         log = IterationLog(log_path) if log_path is not None else None
         # serial: the first participant (the fluid) alone, then all others
         return CouplingScheme(participants, kind=sol["scheme"], acceleration=make_acceleration(acc_cfg),
