@@ -315,10 +315,27 @@ class _Columns:
         """A copy of V or W with its columns in logical order."""
         return getattr(self, which)[:, self.order]
 
-    def rows(self):
-        """The pairs as a list of dicts (logical order): restart state."""
-        return [{"v": self.V[:, s].copy(), "w": self.W[:, s].copy(),
-                 "step": int(self.step[s]), "serial": int(self.serial[s])} for s in self.order]
+    def state(self) -> dict:
+        """Copies of the slots in use, so that a restart computes in the same
+        slots (the same summation order: bit-identical continuation)."""
+        hw = self._hw
+        return {"V": self.V[:, :hw].copy(), "W": self.W[:, :hw].copy(),
+                "step": self.step[:hw].copy(), "serial": self.serial[:hw].copy(),
+                "order": list(self.order)}
+
+    @classmethod
+    def from_state(cls, d, n_local):
+        V = np.asarray(d["V"], dtype=np.float64)
+        if V.shape[0] != n_local:
+            raise ValueError("stored QN columns do not match the interface size")
+        hw = V.shape[1]
+        self = cls(n_local, capacity=max(8, hw))
+        self.V[:, :hw], self.W[:, :hw] = V, np.asarray(d["W"], dtype=np.float64)
+        self.step[:hw], self.serial[:hw] = d["step"], d["serial"]
+        self.order = [int(s) for s in d["order"]]
+        self._free = sorted(set(range(self.V.shape[1])) - set(self.order))
+        self._hw = hw
+        return self
 
 
 class BaseQNAcceleration(Acceleration):
@@ -450,7 +467,8 @@ class BaseQNAcceleration(Acceleration):
         # columns are ordered by age, so the expired ones are the last: a
         # truncation of the factorisation (with frozen scaling it stays valid)
         while len(self._cols) and self._cols.step[self._cols.order[-1]] < oldest:
-            self._qr.pop_back()
+            if self._qr.cols == len(self._cols):   # else rebuilt at the first iteration
+                self._qr.pop_back()
             self._cols.pop_back()
         self._prev_r = self._prev_xt = None
 
@@ -505,7 +523,7 @@ class BaseQNAcceleration(Acceleration):
     # ------------------------------------------------------------ state
     def state_dict(self):
         d = super().state_dict()
-        d.update(cols=self._cols.rows(), serial=self._serial,
+        d.update(cols=self._cols.state(), serial=self._serial,
                  total_filtered=self.total_filtered, total_dropped=self.total_dropped)
         if self.scaling == "frozen":  # the factors themselves: rebuilding rounds differently
             d.update(Q=self._qr.Q.copy(), R=self._qr.R.copy())
@@ -513,13 +531,7 @@ class BaseQNAcceleration(Acceleration):
 
     def load_state_dict(self, d):
         super().load_state_dict(d)
-        self._cols = _Columns(self.layout.size if self.layout is not None else 0)
-        for c in reversed(d["cols"]):
-            v = np.array(c["v"], dtype=np.float64)
-            if self.layout is not None and v.size != self.layout.size:
-                raise ValueError("stored QN columns do not match the interface size")
-            self._cols.add_front(v, np.array(c["w"], dtype=np.float64),
-                                 int(c["step"]), int(c["serial"]))
+        self._cols = _Columns.from_state(d["cols"], self.layout.size)
         self._serial = int(d["serial"])
         self.total_filtered = int(d["total_filtered"])
         self.total_dropped = int(d["total_dropped"])
@@ -647,7 +659,7 @@ class IQNIMVJ(BaseQNAcceleration):
     def state_dict(self):
         d = super().state_dict()
         d.update(J=None if self._J is None else self._J.copy(),
-                 chunks=[(Wt.copy(), Z.copy()) for Wt, Z in self._chunks])
+                 chunks=[(Wt.copy(order="K"), Z.copy(order="K")) for Wt, Z in self._chunks])
         return d
 
     def load_state_dict(self, d):

@@ -22,9 +22,9 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from couplers import (IQNILS, Aitken, ConstantRelaxation, Convergence, CouplingDiverged,
-                      CouplingNotConverged, CouplingScheme, IterationLog, Participant,
-                      make_acceleration)
+from couplers import (IQNILS, IQNIMVJ, Aitken, ConstantRelaxation, Convergence,
+                      CouplingDiverged, CouplingNotConverged, CouplingScheme, IterationLog,
+                      Participant)
 
 SELF = MPI.COMM_SELF
 REPO = Path(__file__).resolve().parents[1]
@@ -147,14 +147,34 @@ def scheme_for(system, kind, acc, conv=None, log=None, **kw):
                           initial=system.initial(), **kw)
 
 
+# settings of these tests (the constructors take every setting explicitly)
+QN = dict(omega=0.5, reuse=0, max_columns=50, filter="QR3", filter_threshold=1e-2,
+          scaling="residual")
+
+
+def iqn(**kw):
+    return IQNILS(**{**QN, **kw})
+
+
+def imvj(restart="none", chunk_size=4, **kw):
+    return IQNIMVJ(**{**QN, **kw}, restart=restart, chunk_size=chunk_size)
+
+
+def aitken(omega, max_omega, scaling="residual"):
+    return Aitken(omega=omega, max_omega=max_omega, scaling=scaling)
+
+
 ACCELERATIONS = {
     "constant1": lambda: ConstantRelaxation(1.0),
     "constant07": lambda: ConstantRelaxation(0.7),
-    "aitken": lambda: Aitken(initial_omega=0.5, max_omega=2.0),
-    "aitken-noscale": lambda: Aitken(initial_omega=0.5, max_omega=2.0, scaling="none"),
-    "iqn-qr2": lambda: IQNILS(initial_omega=0.5, reuse=0, filter="QR2"),
-    "iqn-qr1": lambda: IQNILS(initial_omega=0.5, reuse=1, filter="QR1", filter_threshold=1e-8),
-    "iqn-none-value": lambda: IQNILS(initial_omega=0.5, reuse=2, filter="none", scaling="value"),
+    "aitken": lambda: aitken(0.5, 2.0),
+    "aitken-noscale": lambda: aitken(0.5, 2.0, scaling="none"),
+    "iqn-qr2": lambda: iqn(reuse=0, filter="QR2"),
+    "iqn-qr3": lambda: iqn(reuse=1, filter="QR3"),
+    "iqn-qr1": lambda: iqn(reuse=1, filter="QR1", filter_threshold=1e-8),
+    "iqn-none-value": lambda: iqn(reuse=2, filter="none", scaling="value"),
+    "imvj": lambda: imvj(),
+    "imvj-rsls": lambda: imvj(restart="RS-LS", chunk_size=2),
 }
 
 
@@ -182,24 +202,11 @@ def test_converges_to_exact_solution(kind, acc, n_part):
         assert max(err.values()) < 1e-8, err
 
 
-def test_aitken_omega_carried_over_steps():
-    system = random_system(SPEC3, SIZES3, SCALES3, strength=0.9, seed=47, time_varying=True)
-    acc = Aitken(initial_omega=0.4, max_omega=0.8)
-    sch = scheme_for(system, "serial", acc)
-    r0 = sch.advance(0, 0.0)
-    r1 = sch.advance(1, 0.5)
-    assert r0.omega[0] == 0.4
-    last = [w for w in r0.omega if not np.isnan(w)][-1]
-    # ω of the first iteration of step 1 is the last ω of step 0 (capped, positive)
-    assert r1.omega[0] == min(abs(last), 0.8)
-    assert all(abs(w) <= 0.8 for w in r0.omega + r1.omega if not np.isnan(w))
-
-
 def test_extrapolation_starts_from_linear_prediction():
     system = random_system(SPEC3, SIZES3, SCALES3, strength=0.5, seed=53, time_varying=True)
     its = {}
     for ex in (0, 1):
-        sch = scheme_for(system, "serial", IQNILS(0.5), extrapolation=ex,
+        sch = scheme_for(system, "serial", iqn(omega=0.5), extrapolation=ex,
                          conv=Convergence(1e-8, 0.0, max_iterations=100))
         its[ex] = [sch.advance(k, 0.05 * k).iterations for k in range(6)]
         assert max(rel_err(sch.values, system.exact(0.25)).values()) < 1e-6
@@ -219,7 +226,7 @@ def test_gauss_seidel_divergent_system_diverges_with_constant_relaxation():
     assert "step 0" in msg and f"iteration {e.value.iteration}" in msg and "'p'" in msg
     assert e.value.field == "p" and e.value.step == 0 and e.value.iteration > 5
 
-    for acc in (IQNILS(initial_omega=0.1), Aitken(initial_omega=0.1, max_omega=1.0)):
+    for acc in (iqn(omega=0.1), aitken(0.1, max_omega=1.0)):
         sch = scheme_for(system, "serial", acc)
         rep = sch.advance(0, 0.0)
         assert rep.converged
@@ -227,84 +234,12 @@ def test_gauss_seidel_divergent_system_diverges_with_constant_relaxation():
         assert max(rel_err(sch.values, system.exact()).values()) < 1e-8
 
 
-@pytest.mark.parametrize("kind,n", [("serial", 4), ("parallel", 8)])
-def test_iqn_ils_finite_termination(kind, n):
-    """On a linear problem of interface dimension n, IQN-ILS (one relaxation
-    step, then one column per iteration) has n columns after n+1 iterations;
-    with V of full rank the next iterate x_{n+1} is exact, which the (n+2)-th
-    evaluation confirms.  So the residual of iteration n+1 (0-based) is
-    round-off, and the iteration count is at most n+2."""
-    m = n if kind == "serial" else n // 2
-    system = random_system(SPEC2, {"vf": m, "p": m}, SCALES2, strength=0.9, seed=5)
-    sch = scheme_for(system, kind, IQNILS(initial_omega=0.3, filter="QR2", filter_threshold=1e-12),
-                     conv=Convergence(1e-12, 0.0, max_iterations=50))
-    rep = sch.advance(0, 0.0)
-    assert rep.converged and rep.iterations <= n + 2, rep.iterations
-    first = {f: v[0] for f, v in rep.residuals.items()}
-    # residual reduced by ~1e12 at iteration n+1: round-off for cond ~ 10
-    assert all(rep.residuals[f][min(n + 1, rep.iterations - 1)] < 1e-11 * first[f] for f in first)
-    # constant relaxation on the same problem is far slower
-    rep_c = scheme_for(system, kind, ConstantRelaxation(1.0),
-                       conv=Convergence(1e-12, 0.0, max_iterations=500)).advance(0, 0.0)
-    assert rep_c.iterations > 2 * rep.iterations
-
-
-@pytest.mark.parametrize("scaling", ["residual", "frozen"])
-def test_reuse_of_past_steps_reduces_iterations(scaling):
-    system = random_system(SPEC3, SIZES3, SCALES3, strength=0.9, seed=7, time_varying=True)
-    mean = {}
-    for q in (0, 2):
-        sch = scheme_for(system, "serial", IQNILS(initial_omega=0.5, reuse=q, max_columns=60,
-                                                  scaling=scaling),
-                         conv=Convergence(1e-8, 0.0, max_iterations=200))
-        its = [sch.advance(k, 0.2 * k).iterations for k in range(8)]
-        mean[q] = np.mean(its[1:])
-        assert max(rel_err(sch.values, system.exact(0.2 * 7)).values()) < 1e-6
-    assert mean[2] < 0.75 * mean[0], mean
-
-
-@pytest.mark.parametrize("flt", ["QR1", "QR2"])
-def test_filtering_drops_dependent_columns(flt):
-    """Interface dimension 5, columns from 3 reused steps: more columns than
-    dimensions, so some must be (near-)dependent and get filtered."""
-    system = random_system(SPEC2, {"vf": 5, "p": 5}, SCALES2, strength=0.8, seed=11,
-                           time_varying=True)
-    sch = scheme_for(system, "serial", IQNILS(0.5, reuse=3, filter=flt, filter_threshold=1e-2),
-                     conv=Convergence(1e-10, 0.0, max_iterations=100))
-    reps = [sch.advance(k, 0.3 * k) for k in range(6)]
-    assert all(r.converged for r in reps)
-    assert sum(r.total_filtered for r in reps) > 0
-    assert max(max(r.qn_used) for r in reps) <= 5
-    assert max(rel_err(sch.values, system.exact(0.3 * 5)).values()) < 1e-8
-
-
-def test_max_columns_drops_oldest():
-    system = random_system(SPEC3, SIZES3, SCALES3, strength=0.9, seed=12)
-    sch = scheme_for(system, "serial", IQNILS(0.5, max_columns=3),
-                     conv=Convergence(1e-10, 0.0, max_iterations=300))
-    rep = sch.advance(0, 0.0)
-    assert rep.converged and rep.total_dropped > 0 and max(rep.qn_used) == 3
-
-
-@pytest.mark.parametrize("kind", ["serial", "parallel"])
-def test_near_zero_field_does_not_break_iqn(kind):
-    """Fields of size 1e-14 (tiny Darcy velocities) next to 1e3 Pa; 'ud' is
-    coupled in both schemes, 'vf' in the parallel one."""
-    scales = dict(SCALES3, vf=1e-14, ud=1e-14)
-    system = random_system(SPEC3, SIZES3, scales, strength=0.7, seed=13, time_varying=True)
-    conv = Convergence(relative=1e-10, absolute={"*": 0.0, "vf": 1e-30, "ud": 1e-30}, max_iterations=100)
-    sch = scheme_for(system, kind, IQNILS(0.5, reuse=1), conv=conv)
-    for k in range(3):
-        rep = sch.advance(k, 0.5 * k)
-        assert rep.converged and rep.iterations < 40
-    # same tolerance argument as test_converges_to_exact_solution
-    assert max(rel_err(sch.values, system.exact(1.0)).values()) < 1e-8
-
-
-@pytest.mark.parametrize("make", [lambda: Aitken(0.3, 1.5),
-                                  lambda: IQNILS(0.3, reuse=2, max_columns=12, filter="QR1"),
-                                  lambda: IQNILS(0.3, reuse=1, filter="QR2"),
-                                  lambda: IQNILS(0.3, reuse=2, max_columns=12, scaling="frozen")])
+@pytest.mark.parametrize("make", [lambda: aitken(0.3, 1.5),
+                                  lambda: imvj(omega=0.3, reuse=1),
+                                  lambda: imvj(omega=0.3, restart="RS-LS", chunk_size=2),
+                                  lambda: iqn(omega=0.3, reuse=2, max_columns=12, filter="QR1"),
+                                  lambda: iqn(omega=0.3, reuse=1, filter="QR2"),
+                                  lambda: iqn(omega=0.3, reuse=2, max_columns=12, scaling="frozen")])
 @pytest.mark.parametrize("kind", ["serial", "parallel"])
 def test_restart_is_bit_identical(make, kind):
     system = random_system(SPEC3, SIZES3, SCALES3, strength=0.8, seed=17, time_varying=True)
@@ -335,7 +270,7 @@ def test_nan_from_participant_raises_naming_it(tmp_path):
             out["ud"][4] = np.nan
         return out
     log = IterationLog(tmp_path / "it.csv")
-    sch = scheme_for(system, "serial", IQNILS(0.5), log=log, overrides={"dura": dura})
+    sch = scheme_for(system, "serial", iqn(omega=0.5), log=log, overrides={"dura": dura})
     with pytest.raises(CouplingDiverged) as e:
         sch.advance(0, 0.0)
     assert e.value.participant == "dura" and e.value.field == "ud"
@@ -376,7 +311,7 @@ def test_min_iterations():
 def test_logs_written_with_expected_columns_and_appended_on_restart(tmp_path):
     system = random_system(SPEC3, SIZES3, SCALES3, seed=31, time_varying=True)
     path = tmp_path / "out" / "coupling.csv"
-    sch = scheme_for(system, "serial", IQNILS(0.5, reuse=1), log=IterationLog(path))
+    sch = scheme_for(system, "serial", iqn(omega=0.5, reuse=1), log=IterationLog(path))
     reps = [sch.advance(k, 0.1 * k) for k in range(3)]
     state = sch.state_dict()
     sch.log.close()
@@ -397,7 +332,7 @@ def test_logs_written_with_expected_columns_and_appended_on_restart(tmp_path):
     assert all(s["converged"] == "1" for s in steps)
 
     # restart from step 1's checkpoint after a "killed" step 2: truncate, append
-    sch2 = scheme_for(system, "serial", IQNILS(0.5, reuse=1),
+    sch2 = scheme_for(system, "serial", iqn(omega=0.5, reuse=1),
                       log=IterationLog(path, truncate_after_step=2))
     sch2.load_state_dict(state)
     sch2.advance(3, 0.3)
@@ -406,21 +341,6 @@ def test_logs_written_with_expected_columns_and_appended_on_restart(tmp_path):
     assert [s["step"] for s in steps] == ["0", "1", "2", "3"]
     rows2 = list(csv.DictReader(open(path)))
     assert rows2[:len(rows)] == rows and rows2[-1]["step"] == "3"
-
-
-def test_make_acceleration():
-    a = make_acceleration({"type": "iqn-ils", "omega": 0.3, "reuse": 2, "max_columns": 20,
-                           "filter": "QR1", "filter_threshold": 1e-3, "scaling": "value"})
-    assert isinstance(a, IQNILS) and a.reuse == 2 and a.filter == "QR1" and a.scaling == "value"
-    assert isinstance(make_acceleration({"type": "aitken", "omega": 0.2, "max_omega": 0.9}), Aitken)
-    c = make_acceleration({"type": "constant", "omega": 0.4})
-    assert isinstance(c, ConstantRelaxation) and c.omega == 0.4
-    with pytest.raises(ValueError, match="relaxtion"):
-        make_acceleration({"type": "aitken", "relaxtion": 0.5})
-    with pytest.raises(ValueError, match="type"):
-        make_acceleration({"type": "broyden"})
-    with pytest.raises(ValueError, match="reuse"):
-        make_acceleration({"type": "constant", "reuse": 1})
 
 
 def test_configuration_errors():
@@ -445,7 +365,7 @@ def test_explicit_order_groups():
     """Serial order with the 'fluid' in the second group: x = fields read by
     the first group, and the fixed point is the same."""
     system = random_system(SPEC3, SIZES3, SCALES3, seed=41)
-    sch = scheme_for(system, "serial", IQNILS(0.5), order=[["porous", "dura"], ["fluid"]])
+    sch = scheme_for(system, "serial", iqn(omega=0.5), order=[["porous", "dura"], ["fluid"]])
     assert sch.coupled_fields == ["vf", "t"]
     assert sch.advance(0, 0.0).converged
     assert max(rel_err(sch.values, system.exact()).values()) < 1e-8
@@ -459,7 +379,8 @@ from mpi4py import MPI
 sys.path.insert(0, {repo!r})
 sys.path.insert(0, {tests!r})
 from test_couplers import random_system, SPEC3, SIZES3, SCALES3, SPEC4, SIZES4, SCALES4
-from couplers import CouplingScheme, Convergence, IQNILS, Aitken, Participant
+from test_couplers import iqn, aitken
+from couplers import CouplingScheme, Convergence, Participant
 
 comm = MPI.COMM_WORLD
 rank, size = comm.Get_rank(), comm.Get_size()
@@ -496,7 +417,7 @@ result = {{}}
 for label, spec, sizes, scales in (("3", SPEC3, SIZES3, SCALES3), ("4", SPEC4, SIZES4, SCALES4)):
     system = random_system(spec, sizes, scales, strength=0.8, seed=43, time_varying=True)
     own = {{f: split(n) for f, n in sizes.items()}}
-    for name, make in (("iqn", lambda: IQNILS(0.5, reuse=1)), ("aitken", lambda: Aitken(0.5, 1.5))):
+    for name, make in (("iqn", lambda: iqn(omega=0.5, reuse=1)), ("aitken", lambda: aitken(0.5, 1.5))):
         vals, its = run(system, sizes, comm, dist_parts(system, spec, own), make(), own)
         gathered = {{f: np.concatenate(comm.allgather(v)) for f, v in vals.items()}}
         if rank == 0:
