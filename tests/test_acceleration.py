@@ -392,3 +392,39 @@ def test_key_of_another_type_is_a_config_error_naming_the_type_and_its_keys():
     assert isinstance(make_acceleration(acc), IQNIMVJ)
     cfg = load_config("configs/spinal_segment.toml", ["solver.acceleration.type=constant"])
     assert cfg["solver"]["acceleration"] == {"type": "constant", "omega": 0.1}
+
+
+# ------------------------------------------------------------------ end to end
+def _spinal_segment(tmp_path, overrides):
+    from partitioned import timeloop
+    from partitioned.config import load_config
+    from partitioned.scene import Scene
+    cfg = load_config("configs/spinal_segment.toml", overrides + [
+        f"output.directory={str(tmp_path)!r}"])
+    assert timeloop.run(cfg, Scene.from_config(cfg), progress=False) == 0
+    return list(csv.DictReader(open(tmp_path / "coupling_steps.csv")))
+
+
+@pytest.mark.fem
+def test_iqn_ils_with_100_columns_converges_on_the_spinal_segment(tmp_path):
+    """Issue 12: the seed's parameters, IQN-ILS with 100 columns and the
+    default QR3 filter 1e-2 and divergence bound.  preCICE 3.4.1 needs
+    282-346 iterations in step 0 on this map; the bound is 1.2 × 346 = 415
+    (measured here: 283; the old filter rule did not converge in 3000)."""
+    steps = _spinal_segment(tmp_path, ["time.end_time=0.0125", "solver.max_iterations=415",
+                                       "solver.acceleration.max_columns=100",
+                                       "solver.acceleration.reuse=8"])
+    assert len(steps) == 1 and steps[0]["converged"] == "1"
+    assert int(steps[0]["iterations"]) <= 415
+
+
+@pytest.mark.fem
+def test_iqn_imvj_converges_on_the_spinal_segment(tmp_path):
+    """IQN-IMVJ (explicit Jacobian) at the seed's parameters: step 0 is
+    IQN-ILS's (no Jacobian yet); step 1 starts from the carried Jacobian
+    and needs far fewer (measured 283 then 61; IQN-ILS with reuse 8: 130)."""
+    steps = _spinal_segment(tmp_path, ["time.end_time=0.025", "solver.max_iterations=415",
+                                       "solver.acceleration.type=iqn-imvj",
+                                       "solver.acceleration.max_columns=100"])
+    assert [s["converged"] for s in steps] == ["1", "1"]
+    assert int(steps[1]["iterations"]) < 0.5 * int(steps[0]["iterations"])
