@@ -470,7 +470,14 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 
 
 def apply_overrides(raw: dict, overrides) -> dict:
+    """``raw`` with the ``--set`` overrides applied.
+
+    ``--set solver.acceleration.type=T`` switches the file's acceleration to
+    type T: the file's keys that T does not have are dropped (they belong to
+    the type the file chose), while a key given by ``--set`` itself must
+    apply to the resulting type (validation names T's keys otherwise)."""
     raw = copy.deepcopy(raw)
+    set_here = set()
     for text in overrides or ():
         keys, value = parse_override(text)
         node = raw
@@ -479,6 +486,11 @@ def apply_overrides(raw: dict, overrides) -> dict:
             if not isinstance(node, dict):
                 raise ConfigError(f"--set {text!r}: {k} is not a table")
         node[keys[-1]] = value
+        set_here.add(tuple(keys))
+        if keys == ["solver", "acceleration", "type"] and value in ACCELERATION_SCHEMA:
+            for k in [k for k in node if k != "type" and k not in ACCELERATION_SCHEMA[value]
+                      and ("solver", "acceleration", k) not in set_here]:
+                del node[k]
     return raw
 
 
