@@ -51,6 +51,7 @@ class QuantityRecorder:
         self._file = None
         self._columns = None
         self._keep = keep_steps_before
+        self.opened = False  # this recorder has (re)written the file
 
     def _open(self, row: dict):
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -65,6 +66,7 @@ class QuantityRecorder:
             kept = [r for r in old if int(r["step"]) < self._keep]
         self._file = open(self.path, "w", newline="")
         self._writer = csv.DictWriter(self._file, fieldnames=self._columns, extrasaction="ignore")
+        self.opened = True
         self._writer.writeheader()
         self._writer.writerows(kept)
 

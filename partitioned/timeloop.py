@@ -254,6 +254,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
     bar = _progress(len(times), first, progress and comm.rank == 0)
     status, t_loop, last_checkpoint = "completed", _time.perf_counter(), first if resume else None
     recorded = first  # steps whose row is in quantities.csv
+    ended = None      # (how, detail) when the loop ends early
 
     def save_checkpoint(done, t):
         nonlocal last_checkpoint
@@ -290,13 +291,13 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
                 status = f"stopped by on_step after step {done} (t = {t!r} s)"
                 break
     except KeyboardInterrupt as exc:
-        status = f"{'terminated (SIGTERM)' if isinstance(exc, Terminated) else 'interrupted'} at step {recorded}"
+        ended = ("terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted", "")
         raise
     except OutputError as exc:
-        status = f"failed at step {recorded}: {exc}"
+        ended = ("failed", f": {exc}")
         raise
     except Exception as exc:  # keep what is on disk, say what happened, re-raise
-        status = f"failed at step {recorded}: {type(exc).__name__}: {exc}"
+        ended = ("failed", f": {type(exc).__name__}: {exc}")
         raise
     finally:
         restore_sigterm()
@@ -306,8 +307,13 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
                 close()
             except OSError as exc:
                 close_error = close_error or exc
-        if close_error is not None and not status.startswith(("failed", "interrupted", "terminated")):
-            status = f"failed at step {recorded}: write failed closing the outputs: {close_error}"
+        if comm.rank == 0 and recorder.opened and recorder.path.is_file():
+            with open(recorder.path) as f:  # the rows on disk are the truth (a signal
+                recorded = max(sum(1 for _ in f) - 1, 0)  # may fall between write and count)
+        if ended is None and close_error is not None:
+            ended = ("failed", f": write failed closing the outputs: {close_error}")
+        if ended is not None:
+            status = f"{ended[0]} at step {recorded}{ended[1]}"
         if status != "completed" and not status.startswith("stopped"):
             status += (f"; resume with `partitioned run --resume {outdir}` (checkpoint at step "
                        f"{last_checkpoint})" if last_checkpoint is not None
