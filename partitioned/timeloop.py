@@ -20,6 +20,8 @@ import errno
 import json
 import math
 import shutil
+import signal
+import threading
 import time as _time
 from pathlib import Path
 from typing import Callable
@@ -185,6 +187,11 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
     KeyboardInterrupt, each after the summary says how the run ended.
     """
     from partitioned.build import build_problem
+    # Python's SIGINT handler again at C level: the MPI transport (UCX, Open
+    # MPI 5 on Debian 13) replaces it, and Ctrl-C then kills the run
+    # without a summary instead of raising KeyboardInterrupt.
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     comm = MPI.COMM_WORLD
     outdir = Path(cfg["output"]["directory"])
     if resume and initial_state is not None:
