@@ -278,19 +278,22 @@ def test_initial_state_continues_another_run(tmp_path):
 
 
 # --------------------------------------------------------------- the disk
-def test_unwritable_output_directory_is_refused_before_meshing(tmp_path):
+def test_unwritable_output_directory_is_refused_before_meshing(tmp_path, capsys):
     ro = tmp_path / "read_only"
     ro.mkdir()
     ro.chmod(0o555)
     out = ro / "results"
-    cmd = [sys.executable, "-m", "partitioned.cli", "run", BOX, "--set", f"output.directory={str(out)!r}"]
-    drop = None
-    if os.geteuid() == 0:  # root ignores permission bits: run as nobody
-        drop = lambda: (os.setgid(65534), os.setuid(65534))  # noqa: E731
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, preexec_fn=drop,
-                          env={**os.environ, "OPENBLAS_NUM_THREADS": "1", "HOME": str(tmp_path)})
-    assert proc.returncode == 3, proc.stderr[-2000:]
-    assert f"the output directory {out} is not writable" in proc.stderr
+    root = os.geteuid() == 0
+    if root:  # root ignores permission bits: act as nobody for this call
+        os.seteuid(65534)
+    try:
+        code = main(["run", BOX, "--set", f"output.directory={str(out)!r}"])
+    finally:
+        if root:
+            os.seteuid(0)
+    err = capsys.readouterr().err
+    assert code == 3, err
+    assert f"the output directory {out} is not writable" in err
     assert not out.exists()
 
 
