@@ -25,6 +25,8 @@ copies the whole of Q.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.linalg.blas import drot
@@ -39,7 +41,7 @@ HARD_DEPENDENCE = 1e-13
 
 def _rotation(a: float, b: float):
     """(c, s, r) with [[c, s], [-s, c]] @ [a, b] = [r, 0]."""
-    r = float(np.hypot(a, b))
+    r = math.hypot(a, b)
     if r == 0.0:
         return 1.0, 0.0, 0.0
     return a / r, b / r, r
@@ -54,16 +56,20 @@ class DistributedQR:
     def _alloc(self, n_local, capacity):
         self._Q = np.zeros((n_local, capacity), order="F")
         self._R = np.zeros((capacity, capacity))
+        # ||v_i|| = ||R[:, i]||, kept because rotations do not change it
+        self._norms = np.zeros(capacity)
 
     def _reserve(self, cols: int):
         cap = self._R.shape[0]
         if cols <= cap:
             return
         new = max(cols, 2 * cap)
-        Q, R = self._Q, self._R
+        Q, R, norms = self._Q, self._R, self._norms
+        self._alloc(Q.shape[0], new)
         self._alloc(Q.shape[0], new)
         self._Q[:, :self.m] = Q[:, :self.m]
         self._R[:self.m, :self.m] = R[:self.m, :self.m]
+        self._norms[:self.m] = norms[:self.m]
 
     @property
     def cols(self) -> int:
@@ -87,6 +93,7 @@ class DistributedQR:
         self.m = m
         self._Q[:, :m] = Q
         self._R[:m, :m] = R
+        self._norms[:m] = np.linalg.norm(R, axis=0)
 
     def reset(self, n_local=None):
         n = self._Q.shape[0] if n_local is None else n_local
@@ -133,6 +140,7 @@ class DistributedQR:
         self._R[m, :m + 1] = 0.0
         self._R[m, m] = rho
         self._Q[:, m] = w / rho
+        self._norms[m] = nv
         self.m = m + 1
         return True
 
@@ -160,6 +168,8 @@ class DistributedQR:
             R[l, 0], R[l + 1, 0] = r, 0.0
             drot(R[l, l + 1:m + 1], R[l + 1, l + 1:m + 1], c, s, overwrite_x=1, overwrite_y=1)
             drot(Q[:, l], Q[:, l + 1], c, s, overwrite_x=1, overwrite_y=1)
+        self._norms[1:m + 1] = self._norms[:m].copy()
+        self._norms[0] = nv
         self.m = m + 1
         return True
 
@@ -178,6 +188,7 @@ class DistributedQR:
                 drot(R[j, j + 1:m - 1], R[j + 1, j + 1:m - 1], c, s,
                      overwrite_x=1, overwrite_y=1)
             drot(Q[:, j], Q[:, j + 1], c, s, overwrite_x=1, overwrite_y=1)
+        self._norms[k:m - 1] = self._norms[k + 1:m].copy()
         self.m = m - 1
 
     def pop_back(self):
@@ -193,15 +204,15 @@ class DistributedQR:
         ``< threshold · ||R||_F`` (``"matrix"``: QR1); None if there is none."""
         if self.m <= start:
             return None
-        R = self.R
-        d = np.abs(np.diag(R))[start:]
+        d = np.abs(np.diag(self.R))[start:]
+        norms = self._norms[start:self.m]
         if relative_to == "column":
-            bound = threshold * np.linalg.norm(R[:, start:], axis=0)
+            bound = threshold * norms
         else:
-            bound = threshold * np.linalg.norm(R)
+            bound = threshold * np.linalg.norm(self._norms[:self.m])   # ||R||_F
         small = np.nonzero(d < bound)[0]
         return int(small[0]) + start if small.size else None
 
     def solve(self, b) -> np.ndarray:
         """``R^{-1} b``."""
-        return solve_triangular(self.R, b, lower=False)
+        return solve_triangular(self.R, b, lower=False, check_finite=False)
