@@ -410,7 +410,9 @@ def test_iqn_ils_with_100_columns_converges_on_the_spinal_segment(tmp_path):
     """Issue 12: the seed's parameters, IQN-ILS with 100 columns and the
     default QR3 filter 1e-2 and divergence bound.  preCICE 3.4.1 needs
     282-346 iterations in step 0 on this map; the bound is 1.2 × 346 = 415
-    (measured here: 283; the old filter rule did not converge in 3000)."""
+    (measured here: 283 to 294 -- the transient amplifies round-off, so the
+    count moves with the summation order; the old filter rule did not
+    converge in 3000)."""
     steps = _spinal_segment(tmp_path, ["time.end_time=0.0125", "solver.max_iterations=415",
                                        "solver.acceleration.max_columns=100",
                                        "solver.acceleration.reuse=8"])
