@@ -9,9 +9,10 @@ measures how much of column i is not already explained by the newer columns
 column is a plain truncation.
 
 * :meth:`insert_front` orthogonalises a new column against Q by classical
-  Gram–Schmidt with one re-orthogonalisation pass (CGS2, "twice is enough";
-  each pass is one reduction of m numbers, so the result does not depend on
-  how the rows are split over ranks, up to round-off in the reductions), puts
+  Gram–Schmidt, with a second pass when the first one cancelled much of the
+  column (CGS2, "twice is enough"; each pass is one reduction of m numbers,
+  so the result does not depend on how the rows are split over ranks, up to
+  round-off in the reductions, and every rank takes the same branch), puts
   it behind the last column and moves it to the front with m Givens
   rotations (Q stays orthonormal, R triangular).
 * :meth:`append` inserts at the back (used to rebuild newest-first).
@@ -37,6 +38,10 @@ from ._comm import Reducer
 #: the others (its part orthogonal to them is round-off): a new column is then
 #: not inserted incrementally, and the filter "none" deletes old columns below it.
 HARD_DEPENDENCE = 1e-13
+
+
+#: a second Gram–Schmidt pass when ||v_orth|| < 0.7 ||v|| ("twice is enough")
+_REORTHOGONALISE = 0.7
 
 
 def _rotation(a: float, b: float):
@@ -109,7 +114,9 @@ class DistributedQR:
 
     # ------------------------------------------------------------ insertion
     def _orthogonalise(self, v):
-        """CGS2: (h, ||v||, w, ||w||) with v = Q h + w, w ⟂ Q."""
+        """Classical Gram–Schmidt, repeated once when the first pass lost more
+        than 30 % of the norm (the Daniel–Gragg–Kaufman–Stewart test,
+        preCICE's θ = 1/0.7): (h, ||v||, w, ||w||) with v = Q h + w, w ⟂ Q."""
         m = self.m
         if m == 0:
             nv = self.reducer.norm(v)
@@ -119,10 +126,13 @@ class DistributedQR:
         s = self.reducer.sum(np.concatenate([Q.T @ v, [np.dot(v, v)]]))
         h, nv = s[:m], float(np.sqrt(s[m]))
         w = v - Q @ h
-        s2 = self.reducer.sum(np.concatenate([Q.T @ w, [np.dot(w, w)]]))
-        w -= Q @ s2[:m]
-        h = h + s2[:m]
-        return h, nv, w, self.reducer.norm(w)
+        rho = self.reducer.norm(w)
+        if rho < _REORTHOGONALISE * nv:
+            s2 = self.reducer.sum(np.concatenate([Q.T @ w, [np.dot(w, w)]]))
+            w -= Q @ s2[:m]
+            h = h + s2[:m]
+            rho = self.reducer.norm(w)
+        return h, nv, w, rho
 
     def _accept(self, nv, rho, threshold) -> bool:
         return (np.isfinite(nv) and nv > 0.0 and np.isfinite(rho)

@@ -406,6 +406,7 @@ def _spinal_segment(tmp_path, overrides):
 
 
 @pytest.mark.fem
+@pytest.mark.slow
 def test_iqn_ils_with_100_columns_converges_on_the_spinal_segment(tmp_path):
     """Issue 12: the seed's parameters, IQN-ILS with 100 columns and the
     default QR3 filter 1e-2 and divergence bound.  preCICE 3.4.1 needs
@@ -421,6 +422,7 @@ def test_iqn_ils_with_100_columns_converges_on_the_spinal_segment(tmp_path):
 
 
 @pytest.mark.fem
+@pytest.mark.slow
 def test_iqn_imvj_converges_on_the_spinal_segment(tmp_path):
     """IQN-IMVJ (explicit Jacobian) at the seed's parameters: step 0 is
     IQN-ILS's (no Jacobian yet); step 1 starts from the carried Jacobian
