@@ -257,8 +257,9 @@ class _Columns:
     copy of W is made.  The buffers grow by doubling.
     """
 
-    def __init__(self, n_local: int, capacity: int = 8):
+    def __init__(self, n_local: int, capacity: int = 8, limit=None):
         self.n = n_local
+        self.limit = limit       # most pairs ever held (caps the doubling)
         self.V = np.zeros((n_local, capacity), order="F")
         self.W = np.zeros((n_local, capacity), order="F")
         self.step = np.zeros(capacity, dtype=np.int64)
@@ -272,15 +273,16 @@ class _Columns:
 
     def _grow(self):
         cap = self.V.shape[1]
+        size = 2 * cap if self.limit is None else max(cap + 1, min(2 * cap, self.limit))
         for name in ("V", "W"):
-            new = np.zeros((self.n, 2 * cap), order="F")
+            new = np.zeros((self.n, size), order="F")
             new[:, :cap] = getattr(self, name)
             setattr(self, name, new)
         for name in ("step", "serial"):
-            new = np.zeros(2 * cap, dtype=np.int64)
+            new = np.zeros(size, dtype=np.int64)
             new[:cap] = getattr(self, name)
             setattr(self, name, new)
-        self._free.extend(range(cap, 2 * cap))
+        self._free.extend(range(cap, size))
 
     def add_front(self, v, w, step, serial):
         if not self._free:
@@ -324,12 +326,12 @@ class _Columns:
                 "order": list(self.order)}
 
     @classmethod
-    def from_state(cls, d, n_local):
+    def from_state(cls, d, n_local, limit=None):
         V = np.asarray(d["V"], dtype=np.float64)
         if V.shape[0] != n_local:
             raise ValueError("stored QN columns do not match the interface size")
         hw = V.shape[1]
-        self = cls(n_local, capacity=max(8, hw))
+        self = cls(n_local, capacity=max(8, hw), limit=limit)
         self.V[:, :hw], self.W[:, :hw] = V, np.asarray(d["W"], dtype=np.float64)
         self.step[:hw], self.serial[:hw] = d["step"], d["serial"]
         self.order = [int(s) for s in d["order"]]
@@ -408,8 +410,9 @@ class BaseQNAcceleration(Acceleration):
 
     def bind(self, layout, reducer, convergence=None):
         super().bind(layout, reducer, convergence)
-        self._qr = DistributedQR(layout.size, reducer)
-        self._cols = _Columns(layout.size)
+        # a new pair is stored before the oldest is dropped: max_columns + 1
+        self._qr = DistributedQR(layout.size, reducer, limit=self.max_columns + 1)
+        self._cols = _Columns(layout.size, limit=self.max_columns + 1)
 
     # ----------------------------------------------------------- columns
     def _delete(self, i, counter):
@@ -531,7 +534,7 @@ class BaseQNAcceleration(Acceleration):
 
     def load_state_dict(self, d):
         super().load_state_dict(d)
-        self._cols = _Columns.from_state(d["cols"], self.layout.size)
+        self._cols = _Columns.from_state(d["cols"], self.layout.size, self.max_columns + 1)
         self._serial = int(d["serial"])
         self.total_filtered = int(d["total_filtered"])
         self.total_dropped = int(d["total_dropped"])

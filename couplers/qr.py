@@ -53,28 +53,46 @@ def _rotation(a: float, b: float):
 
 
 class DistributedQR:
-    def __init__(self, n_local: int, reducer: Reducer, capacity: int = 8):
+    """R lives in a buffer twice as wide as the capacity, at a column offset:
+    inserting a column at the front moves the offset instead of R (rows keep
+    their place), so no update shifts the whole of R either."""
+
+    def __init__(self, n_local: int, reducer: Reducer, capacity: int = 8, limit=None):
         self.reducer = reducer
+        self.limit = limit      # most columns ever held (caps the doubling)
         self.m = 0
         self._alloc(n_local, max(1, capacity))
 
     def _alloc(self, n_local, capacity):
         self._Q = np.zeros((n_local, capacity), order="F")
-        self._R = np.zeros((capacity, capacity))
+        self._R = np.zeros((capacity, 2 * capacity))
+        self._off = capacity    # buffer column of logical column 0
         # ||v_i|| = ||R[:, i]||, kept because rotations do not change it
         self._norms = np.zeros(capacity)
 
     def _reserve(self, cols: int):
-        cap = self._R.shape[0]
+        cap = self._Q.shape[1]
         if cols <= cap:
             return
         new = max(cols, 2 * cap)
-        Q, R, norms = self._Q, self._R, self._norms
+        if self.limit is not None:
+            new = max(cols, min(new, self.limit))
+        Q, R, norms = self._Q, self.R, self._norms
         self._alloc(Q.shape[0], new)
-        self._alloc(Q.shape[0], new)
-        self._Q[:, :self.m] = Q[:, :self.m]
-        self._R[:self.m, :self.m] = R[:self.m, :self.m]
-        self._norms[:self.m] = norms[:self.m]
+        m = self.m
+        self._Q[:, :m] = Q[:, :m]
+        self._R[:m, self._off:self._off + m] = R
+        self._norms[:m] = norms[:m]
+
+    def _recentre(self, front: bool):
+        """Move R's block so that a column fits in front of it (``front``) or
+        behind it; amortised O(m) per insertion."""
+        m, width = self.m, self._R.shape[1]
+        off = width - m - 1 if front else 0
+        block = self.R.copy()
+        self._R[:m, :] = 0.0
+        self._R[:m, off:off + m] = block
+        self._off = off
 
     @property
     def cols(self) -> int:
@@ -88,23 +106,24 @@ class DistributedQR:
     @property
     def R(self) -> np.ndarray:
         """R (a view, m × m)."""
-        return self._R[:self.m, :self.m]
+        return self._R[:self.m, self._off:self._off + self.m]
 
     def set_factors(self, Q, R):
         """Load factors (restart state)."""
         Q, R = np.asarray(Q, dtype=np.float64), np.asarray(R, dtype=np.float64)
         m = R.shape[0]
-        self._alloc(Q.shape[0], max(self._R.shape[0], m, 1))
+        self._alloc(Q.shape[0], max(self._Q.shape[1], m, 1))
         self.m = m
         self._Q[:, :m] = Q
-        self._R[:m, :m] = R
+        self.R[...] = R
         self._norms[:m] = np.linalg.norm(R, axis=0)
 
     def reset(self, n_local=None):
         n = self._Q.shape[0] if n_local is None else n_local
         if n != self._Q.shape[0]:
-            self._alloc(n, self._R.shape[0])
+            self._alloc(n, self._Q.shape[1])
         self.m = 0
+        self._off = self._Q.shape[1]
 
     def project(self, v) -> np.ndarray:
         """``Q^T v`` (globally reduced)."""
@@ -146,9 +165,12 @@ class DistributedQR:
             return False
         m = self.m
         self._reserve(m + 1)
-        self._R[:m, m] = h
-        self._R[m, :m + 1] = 0.0
-        self._R[m, m] = rho
+        if self._off + m + 1 > self._R.shape[1]:
+            self._recentre(front=False)
+        off = self._off
+        self._R[:m, off + m] = h
+        self._R[m, off:off + m + 1] = 0.0
+        self._R[m, off + m] = rho
         self._Q[:, m] = w / rho
         self._norms[m] = nv
         self.m = m + 1
@@ -164,20 +186,25 @@ class DistributedQR:
             return False
         m = self.m
         self._reserve(m + 1)
+        if self._off == 0:
+            self._recentre(front=True)
         Q, R = self._Q, self._R
         Q[:, m] = w / rho
-        # [v, V] = [Q, q] [[h, R], [rho, 0]]: shift R one column right, put
-        # (h, rho) in column 0, then rotate rows bottom-up to zero column 0
-        # below its first entry; the same rotations act on Q's columns.
-        R[:m, 1:m + 1] = R[:m, :m].copy()
-        R[m, :m + 1] = 0.0
-        R[:m, 0] = h
-        R[m, 0] = rho
+        # [v, V] = [Q, q] [[h, R], [rho, 0]]: R keeps its place, (h, rho)
+        # becomes the column in front of it and a new bottom row; rotating
+        # rows bottom-up zeroes that column below its first entry, and the
+        # same rotations act on Q's columns.
+        off = self._off - 1
+        R[m, off:off + m + 1] = 0.0
+        R[:m, off] = h
+        R[m, off] = rho
         for l in range(m - 1, -1, -1):
-            c, s, r = _rotation(R[l, 0], R[l + 1, 0])
-            R[l, 0], R[l + 1, 0] = r, 0.0
-            drot(R[l, l + 1:m + 1], R[l + 1, l + 1:m + 1], c, s, overwrite_x=1, overwrite_y=1)
+            c, s, r = _rotation(R[l, off], R[l + 1, off])
+            R[l, off], R[l + 1, off] = r, 0.0
+            drot(R[l, off + l + 1:off + m + 1], R[l + 1, off + l + 1:off + m + 1], c, s,
+                 overwrite_x=1, overwrite_y=1)
             drot(Q[:, l], Q[:, l + 1], c, s, overwrite_x=1, overwrite_y=1)
+        self._off = off
         self._norms[1:m + 1] = self._norms[:m].copy()
         self._norms[0] = nv
         self.m = m + 1
@@ -190,12 +217,19 @@ class DistributedQR:
         if not 0 <= k < m:
             raise IndexError(k)
         Q, R = self._Q, self._R
-        R[:m, k:m - 1] = R[:m, k + 1:m].copy()
+        off = self._off
+        if k < m // 2:     # move the k columns in front of it one place back
+            R[:m, off + 1:off + k + 1] = R[:m, off:off + k].copy()
+            R[:m, off] = 0.0
+            off = self._off = off + 1
+        else:              # move the columns behind it one place forward
+            R[:m, off + k:off + m - 1] = R[:m, off + k + 1:off + m].copy()
+        R[:m, off + m - 1] = 0.0
         for j in range(k, m - 1):
-            c, s, r = _rotation(R[j, j], R[j + 1, j])
-            R[j, j], R[j + 1, j] = r, 0.0
+            c, s, r = _rotation(R[j, off + j], R[j + 1, off + j])
+            R[j, off + j], R[j + 1, off + j] = r, 0.0
             if j + 1 < m - 1:
-                drot(R[j, j + 1:m - 1], R[j + 1, j + 1:m - 1], c, s,
+                drot(R[j, off + j + 1:off + m - 1], R[j + 1, off + j + 1:off + m - 1], c, s,
                      overwrite_x=1, overwrite_y=1)
             drot(Q[:, j], Q[:, j + 1], c, s, overwrite_x=1, overwrite_y=1)
         self._norms[k:m - 1] = self._norms[k + 1:m].copy()
