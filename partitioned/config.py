@@ -504,22 +504,7 @@ def load_config(path: str | Path | None = None, overrides=(), raw: dict | None =
             raw = tomllib.loads(path.read_text())
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
-    cfg = validate(apply_overrides(_retyped_acceleration(raw, overrides), overrides))
+    cfg = validate(apply_overrides(raw, overrides))
     cfg["_source"] = str(path) if path else "<dict>"
     return cfg
 
-
-def _retyped_acceleration(raw: dict, overrides) -> dict:
-    """``--set solver.acceleration.type=T`` changing the file's type: the
-    file's acceleration keys belong to its own type, so those that T does not
-    have are left out (keys set on the command line are still checked)."""
-    types = [v for keys, v in map(parse_override, overrides or ())
-             if keys == ["solver", "acceleration", "type"]]
-    section = raw.get("solver", {}).get("acceleration")
-    if not types or not isinstance(section, dict) or types[-1] not in ACCELERATION_SCHEMA \
-            or section.get("type", ACCELERATION_TYPE.default) == types[-1]:
-        return raw
-    raw = copy.deepcopy(raw)
-    raw["solver"]["acceleration"] = {k: v for k, v in section.items()
-                                     if k in ACCELERATION_SCHEMA[types[-1]]}
-    return raw
