@@ -507,4 +507,3 @@ def load_config(path: str | Path | None = None, overrides=(), raw: dict | None =
     cfg = validate(apply_overrides(raw, overrides))
     cfg["_source"] = str(path) if path else "<dict>"
     return cfg
-
