@@ -6,7 +6,8 @@ iteration is what the coupling scheme does per coupling iteration: observe
 (form the new pair, insert it at the front of the QR, run the QR3 filter,
 drop the oldest column beyond max_columns) and update (least squares and
 ``W c``; IQN-IMVJ also applies its Jacobian).  Printed: ms per iteration,
-the share of each part, and the ratio to ``--participants-ms`` (default 30
+the same in units of one pass over an n × m matrix (timed between the
+iterations, so the ratio holds on a shared machine), and the ratio to ``--participants-ms`` (default 30
 ms, the participants' time per coupling iteration on the default ``cns``
 scene, issue 8).  Serial, one process:
 
@@ -43,9 +44,12 @@ def loaded(acc, n, m, rng):
     return acc
 
 
-def timed(acc, rng, iterations, jacobian=False):
+def timed(acc, rng, iterations, unit):
+    """ms per iteration of observe and update, and of one pass ``unit()``
+    timed between them (the machine may be shared: the ratio is what counts)."""
     n = acc.layout.size
-    parts = {"observe (insert, filter, drop)": 0.0, "update (least squares, W c)": 0.0}
+    parts = {"observe (insert, filter, drop)": 0.0, "update (least squares, W c)": 0.0,
+             "pass": 0.0}
     for _ in range(2):       # warm-up: the buffers reach max_columns + 1 once
         acc.observe(*rng.standard_normal((3, n)))
         acc.update()
@@ -56,8 +60,11 @@ def timed(acc, rng, iterations, jacobian=False):
         t1 = time.perf_counter()
         acc.update()
         t2 = time.perf_counter()
+        unit()
+        t3 = time.perf_counter()
         parts["observe (insert, filter, drop)"] += t1 - t0
         parts["update (least squares, W c)"] += t2 - t1
+        parts["pass"] += t3 - t2
     return {k: 1e3 * v / iterations for k, v in parts.items()}
 
 
@@ -75,30 +82,29 @@ def main(argv=None):
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     Q = np.asfortranarray(rng.standard_normal((n, m)))
     v = rng.standard_normal(n)
-    t0 = time.perf_counter()
-    for _ in range(5):
-        Q.T @ v
-    one_pass = 1e3 * (time.perf_counter() - t0) / 5
-    del Q
-    print(f"one pass over an n x m matrix (Q^T v): {one_pass:.2f} ms -- the unit the "
-          f"update's cost is made of")
+
+    def unit():      # one pass over an n x m matrix, the unit the update is made of
+        return Q.T @ v
     rows = []
     ils = loaded(IQNILS(max_columns=m, **SETTINGS), n, m, rng)
-    rows.append(("IQN-ILS", timed(ils, rng, args.iterations)))
+    rows.append(("IQN-ILS", timed(ils, rng, args.iterations, unit)))
     imvj = loaded(IQNIMVJ(max_columns=m, restart="none", chunk_size=1, **SETTINGS), n, m, rng)
     imvj._J = rng.standard_normal((n, n)) * 1e-3      # a carried explicit Jacobian
-    rows.append(("IQN-IMVJ, explicit J", timed(imvj, rng, args.iterations)))
+    rows.append(("IQN-IMVJ, explicit J", timed(imvj, rng, args.iterations, unit)))
     rs = loaded(IQNIMVJ(max_columns=m, restart="RS-LS", chunk_size=8, **SETTINGS), n, m, rng)
     k = m // 8                                     # 8 carried chunks of m/8 columns each
     rs._chunks = [(rng.standard_normal((n, k)), rng.standard_normal((k, n))) for _ in range(8)]
-    rows.append(("IQN-IMVJ, RS-LS (8 chunks)", timed(rs, rng, args.iterations)))
+    rows.append(("IQN-IMVJ, RS-LS (8 chunks)", timed(rs, rng, args.iterations, unit)))
     print(f"{'method':28s} {'observe ms':>11s} {'update ms':>10s} {'total ms':>9s} "
-          f"{'passes':>7s} {'/ participants':>15s}")
+          f"{'pass ms':>8s} {'passes':>7s} {'/ participants':>15s}")
     for name, parts in rows:
-        obs, upd = parts.values()
+        obs, upd, one = parts.values()
         tot = obs + upd
-        print(f"{name:28s} {obs:11.2f} {upd:10.2f} {tot:9.2f} {tot / one_pass:7.1f} "
+        print(f"{name:28s} {obs:11.2f} {upd:10.2f} {tot:9.2f} {one:8.2f} {tot / one:7.1f} "
               f"{tot / args.participants_ms:14.1%}")
+    print("passes: the cost in units of one pass over an n x m matrix (Q^T v), timed "
+          "between the iterations; at ~6.6 ms per pass (this machine, idle) the goal "
+          "of 10 % of 30 ms is 0.45 passes")
 
 
 if __name__ == "__main__":
