@@ -1,4 +1,5 @@
-"""Tests of the `couplers` package on small algebraic coupled systems.
+"""Tests of the coupling schemes (`couplers`) on small algebraic coupled systems
+(the accelerations are tested in test_acceleration.py, the QR in test_qr.py).
 
 Every system is linear and affine per participant, so its fixed point is the
 solution of one assembled linear system, computed here with a dense direct
@@ -431,6 +432,7 @@ if rank == 0:
 '''
 
 
+@pytest.mark.mpi
 def test_mpi_two_ranks_matches_serial(tmp_path):
     script = tmp_path / "mpi_couplers.py"
     script.write_text(MPI_SCRIPT.format(repo=str(REPO), tests=str(REPO / "tests")))
