@@ -515,10 +515,6 @@ class BaseQNAcceleration(Acceleration):
         """``c = argmin ||D (V c + r)||`` (D: the scaling) from the QR."""
         return self._qr.solve(-self._qr.project(self.scaled(r)))
 
-    def W(self) -> np.ndarray:
-        """Local rows of W, columns in QR order (physical units; a copy)."""
-        return self._cols.matrix("W")
-
     def info(self):
         return {"omega": self._last_omega, "qn_used": self._last_used,
                 "qn_filtered": self._it_filtered, "qn_dropped": self._it_dropped}
