@@ -392,6 +392,15 @@ def test_key_of_another_type_is_a_config_error_naming_the_type_and_its_keys():
     assert isinstance(make_acceleration(acc), IQNIMVJ)
     cfg = load_config("configs/spinal_segment.toml", ["solver.acceleration.type=constant"])
     assert cfg["solver"]["acceleration"] == {"type": "constant", "omega": 0.1}
+    # another type on the command line: the file's keys of its own type are
+    # left out (cns.toml sets reuse, max_columns, ... for iqn-ils) ...
+    cfg = load_config("configs/cns.toml", ["solver.acceleration.type=aitken"])
+    assert cfg["solver"]["acceleration"] == {"type": "aitken", "omega": 5e-4, "max_omega": 1.0,
+                                             "scaling": "frozen"}
+    # ... but a key given for it on the command line is still checked
+    with pytest.raises(ConfigError, match="reuse does not apply to acceleration type 'aitken'"):
+        load_config("configs/cns.toml", ["solver.acceleration.type=aitken",
+                                         "solver.acceleration.reuse=20"])
 
 
 # ------------------------------------------------------------------ end to end
@@ -406,11 +415,14 @@ def _spinal_segment(tmp_path, overrides):
 
 
 @pytest.mark.fem
+@pytest.mark.slow
 def test_iqn_ils_with_100_columns_converges_on_the_spinal_segment(tmp_path):
     """Issue 12: the seed's parameters, IQN-ILS with 100 columns and the
     default QR3 filter 1e-2 and divergence bound.  preCICE 3.4.1 needs
     282-346 iterations in step 0 on this map; the bound is 1.2 × 346 = 415
-    (measured here: 283; the old filter rule did not converge in 3000)."""
+    (measured here: 283 to 294 -- the transient amplifies round-off, so the
+    count moves with the summation order; the old filter rule did not
+    converge in 3000)."""
     steps = _spinal_segment(tmp_path, ["time.end_time=0.0125", "solver.max_iterations=415",
                                        "solver.acceleration.max_columns=100",
                                        "solver.acceleration.reuse=8"])
@@ -419,6 +431,7 @@ def test_iqn_ils_with_100_columns_converges_on_the_spinal_segment(tmp_path):
 
 
 @pytest.mark.fem
+@pytest.mark.slow
 def test_iqn_imvj_converges_on_the_spinal_segment(tmp_path):
     """IQN-IMVJ (explicit Jacobian) at the seed's parameters: step 0 is
     IQN-ILS's (no Jacobian yet); step 1 starts from the carried Jacobian
