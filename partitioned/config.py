@@ -148,6 +148,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "divergence_factor": Key(NUMBER, 1e6, "residual growth over the step's first "
                                  "residual taken as divergence", check=lambda v: None if v > 1 else "must be > 1"),
         "acceleration": Key((dict,), {}, "acceleration section (type, omega, ...)"),
+        "transmission": Key((dict,), {}, "transmission section: what the fluid receives on "
+                            "each interface (sigma, dura, alpha_sigma, alpha_dura)"),
         "petsc_options": Key((dict,), {}, "PETSc options passed to every subsolver's KSP"),
     },
     "output": {
@@ -172,6 +174,18 @@ ACCELERATION_SCHEMA: dict[str, Key] = {
                    "first residual or value, or by the run's first residual kept for every step "
                    "(frozen: the QN model is then never rebuilt)",
                    choices=("residual", "value", "frozen", "none")),
+}
+TRANSMISSION_CHOICES = ("dirichlet-neumann", "robin")
+WEIGHT = (str, int, float)  # "auto" or a number
+TRANSMISSION_SCHEMA: dict[str, Key] = {
+    "sigma": Key((str,), "dirichlet-neumann", "Sigma: the fluid takes the pore pressure (Neumann) "
+                 "or a Robin condition on its normal traction", choices=TRANSMISSION_CHOICES),
+    "dura": Key((str,), "dirichlet-neumann", "Gamma^d: the fluid takes the dura velocity "
+                "(Dirichlet) or a Robin condition (Robin-Neumann)", choices=TRANSMISSION_CHOICES),
+    "alpha_sigma": Key(WEIGHT, "auto", "Robin weight on Sigma; auto: the tissue's undrained "
+                       "normal impedance (partitioned/robin.py)", unit="Pa s/m"),
+    "alpha_dura": Key(WEIGHT, "auto", "Robin weight on Gamma^d; auto: the generalised-string "
+                      "impedance of the dura", unit="Pa s/m"),
 }
 ABSOLUTE_TOLERANCE_DEFAULTS = {"pressure": 1e-8, "velocity": 1e-14, "force": 1e-12,
                                "flow_rate": 1e-16}
@@ -242,6 +256,8 @@ def validate(raw: dict) -> dict:
            for section, schema in SCHEMA.items()}
     cfg["solver"]["acceleration"] = _fill_section(
         "solver.acceleration", ACCELERATION_SCHEMA, cfg["solver"]["acceleration"])
+    cfg["solver"]["transmission"] = _check_transmission(_fill_section(
+        "solver.transmission", TRANSMISSION_SCHEMA, cfg["solver"]["transmission"]))
     tol = cfg["solver"]["absolute_tolerance"]
     for kind, value in tol.items():
         if kind not in ABSOLUTE_TOLERANCE_DEFAULTS:
@@ -256,6 +272,22 @@ def validate(raw: dict) -> dict:
     _resolve_physics(cfg)
     cfg["output"]["directory"] = cfg["output"]["directory"].format(name=cfg["scene"]["name"])
     return cfg
+
+
+def _check_transmission(tr: dict) -> dict:
+    for name in ("alpha_sigma", "alpha_dura"):
+        value = tr[name]
+        if isinstance(value, bool):
+            raise ConfigError(f"solver.transmission.{name} must be \"auto\" or a number [Pa s/m]")
+        if isinstance(value, str):
+            if value != "auto":
+                raise ConfigError(f"solver.transmission.{name} = {value!r} must be \"auto\" or "
+                                  "a number [Pa s/m]")
+        elif not (math.isfinite(value) and value > 0):
+            raise ConfigError(f"solver.transmission.{name} = {value!r} Pa s/m must be finite and > 0")
+        else:
+            tr[name] = float(value)
+    return tr
 
 
 def _check_geometry(cfg):

@@ -43,21 +43,36 @@ LINKS = (
     ("dura_velocity", "dura", "dura_velocity", "fluid", "dura_velocity", None, ("dura",)),
     ("dura_reaction", "fluid", "dura_reaction", "dura", "fluid_reaction", ("dura",), None),
 )
+#: Robin transmission per interface: (field, the fluid's output fed back to
+#: it, its Robin input, interface facets). The data are the fluid's own trace
+#: of the previous iterate (on Sigma exactly the velocity the tissue takes,
+#: on Gamma^d the reaction the dura takes), so the coupler iterates and
+#: accelerates them with the rest of the interface vector.
+ROBIN_LINKS = {
+    "sigma": ("robin_sigma_velocity", "fluid_velocity", "robin_sigma_velocity", SIGMA_NAMES),
+    "dura": ("robin_dura_reaction", "dura_reaction", "robin_dura_reaction", ("dura",)),
+}
+TRANSMISSIONS = ("dirichlet-neumann", "robin")
 #: field kinds, for the absolute convergence floors of the config
 FIELD_KIND = {"porous_pressure": "pressure", "porous_velocity": "velocity",
               "fluid_velocity": "velocity", "dura_velocity": "velocity",
               "dura_reaction": "force", "absorption_pressure": "pressure",
-              "absorption_rate": "flow_rate"}
+              "absorption_rate": "flow_rate", "robin_sigma_velocity": "velocity",
+              "robin_dura_reaction": "force"}
 
 
 @dataclass
 class Link:
+    """One datum from a sender's output to a receiver's input. ``robin``:
+    Robin data of the partitioned fluid (its terms cancel in the monolithic
+    system, which leaves such links out)."""
     field: str
     sender: str
     output: str
     receiver: str
     input: str
     transfer: Transfer
+    robin: bool = False
 
 
 @dataclass
@@ -115,6 +130,46 @@ class CoupledProblem:
                 T = Transfer(o.space, s.submesh.facet_tags, f_snd,
                              i.space, r.submesh.facet_tags, f_rcv, what=field)
                 self.links.append(Link(field, snd, out, rcv, inp, T))
+        self.transmission = {"sigma": None, "dura": None}  # Robin weight [Pa s/m] or None (DN)
+        self._robin_rows = {}   # (alpha_sigma, alpha_dura) -> FluidRobinRows
+        self._fluid_rows = None
+
+    @property
+    def monolithic_links(self) -> list:
+        """The links of the monolithic system: every link but Robin data."""
+        return [l for l in self.links if not l.robin]
+
+    def set_transmission(self, sigma: float | None = None, dura: float | None = None):
+        """Robin transmission with weight ``sigma`` on Sigma / ``dura`` on
+        Gamma^d [Pa s/m] for partitioned solvers built from now on; None:
+        Dirichlet-Neumann there. An interface the scene lacks is left alone."""
+        fluid = self.subsolvers.get("fluid")
+        present = {"sigma": fluid is not None and "poroelastic" in self.subsolvers,
+                   "dura": fluid is not None and "dura" in self.subsolvers}
+        alpha = {"sigma": sigma if present["sigma"] else None,
+                 "dura": dura if present["dura"] else None}
+        self.links = self.monolithic_links
+        for where, (field, out, inp, facets) in ROBIN_LINKS.items():
+            if alpha[where] is not None:
+                V = fluid.outputs[out].space
+                T = Transfer(V, fluid.submesh.facet_tags, facets, V, fluid.submesh.facet_tags,
+                             facets, what=field)
+                self.links.append(Link(field, "fluid", out, "fluid", inp, T, robin=True))
+        self.transmission = alpha
+        key = (alpha["sigma"], alpha["dura"])
+        if key == (None, None):
+            self._fluid_rows = None
+        else:
+            if key not in self._robin_rows:
+                self._robin_rows[key] = fluid.robin_rows(*key)
+            self._fluid_rows = self._robin_rows[key]
+
+    def participant_subsolver(self, name: str):
+        """What a partitioned participant solves: the subsolver, or for the
+        fluid under Robin transmission its Robin rows."""
+        if name == "fluid" and self._fluid_rows is not None:
+            return self._fluid_rows
+        return self.subsolvers[name]
 
     @property
     def comm(self):
@@ -157,7 +212,7 @@ class MonolithicSolver:
         self.petsc_options = petsc_options or {}
         subs = problem.subsolvers
         blocks = {(i, i): subs[i].A for i in self.names}
-        for link in problem.links:
+        for link in problem.monolithic_links:
             B = subs[link.receiver].inputs[link.input].B
             O = subs[link.sender].outputs[link.output].O
             C = B.matMult(link.transfer.M).matMult(O)
@@ -216,7 +271,7 @@ class MonolithicSolver:
     def _rhs(self, t: float, valve_open: bool):
         subs = self.problem.subsolvers
         parts = {n: subs[n].rhs(t).copy() for n in self.names}
-        for link in self.problem.links:
+        for link in self.problem.monolithic_links:
             off = subs[link.sender].outputs[link.output].offset
             if off is None:
                 continue
@@ -307,7 +362,7 @@ class PartitionedSolver:
         return {f: self._zero_field(f) for f in fields}
 
     def _solve_function(self, name, reads, writes):
-        sub = self.problem.subsolvers[name]
+        sub = self.problem.participant_subsolver(name)
         comm = self.problem.comm
 
         def solve(data):

@@ -46,6 +46,8 @@ def make_solver(cfg: dict, problem, outdir: Path | None):
     if cfg["solver"]["kind"] == "monolithic":
         return MonolithicSolver(problem, cfg["solver"]["petsc_options"])
     log = outdir / "coupling.csv" if outdir is not None else None
+    from partitioned.robin import configure_transmission
+    configure_transmission(problem, cfg)  # what the fluid receives (DN or Robin)
     return PartitionedSolver(problem, make_scheme_factory(cfg, log))
 
 

@@ -599,6 +599,110 @@ class FluidSolver(Subsolver):
         """The previous-step state (u_n, p_n) (format and loading: base)."""
         return {"previous": self.previous}
 
+    # ------------------------------------------------ Robin transmission
+    def robin_rows(self, alpha_sigma: float | None = None,
+                   alpha_dura: float | None = None) -> "FluidRobinRows":
+        """This fluid's rows under Robin transmission on Sigma (weight
+        ``alpha_sigma``) and/or Gamma^d (``alpha_dura``) [Pa s/m]; None keeps
+        that interface Dirichlet-Neumann. See :class:`FluidRobinRows`."""
+        return FluidRobinRows(self, alpha_sigma, alpha_dura)
+
+
+class FluidRobinRows(Subsolver):
+    """The fluid's rows of a partitioned solve with Robin transmission.
+
+    A view of a :class:`FluidSolver` (same space, solution, previous state,
+    outputs and right-hand side) with its own matrix and input blocks; the
+    fluid itself (used by the monolithic reference) is left unchanged.
+
+    * Sigma (weight a = ``alpha_sigma``): the normal traction condition
+      sigma^f n.n = -p^p becomes sigma^f n.n + a u.n = -p^p + a y.n, i.e.
+      ``A + a N`` with ``N = <(u.n)(v.n)>_Sigma`` and the input
+      ``robin_sigma_velocity`` y (aux P2 vector on Sigma, [m/s]) with
+      ``B = -a N P_Sigma``. Tangential rows (BJS) are unchanged.
+    * Gamma^d (weight a = ``alpha_dura``): the Dirichlet condition u = u^d
+      becomes the Robin condition sigma^f n + a u = R_k + a u^d, i.e. the
+      rows ``K + a M`` (K: the fluid rows without the Gamma^d condition,
+      M = <u, v>_{Gamma^d}), right-hand side ``b_full`` there, the input
+      ``dura_velocity`` with ``B = -a M P_d`` and the input
+      ``robin_dura_reaction`` R_k (the consistent reaction, aux P2 vector
+      on Gamma^d, [N or N/rad]) with ``B = -P_d``.
+
+    Both Robin data are this fluid's own outputs of the previous iterate
+    (``fluid_velocity``, ``dura_reaction``): where y equals the current
+    trace P_Sigma^T x the a-terms cancel exactly, and where R_k equals
+    E (K x - b_full) the Gamma^d rows give a M (u - u^d) = 0, so a fixed
+    point of the partitioned iteration is the monolithic solution of the
+    Dirichlet-Neumann blocks. Dirichlet dofs of other conditions (no-slip,
+    axis) are left out of N and M (rows and columns).
+    """
+
+    name = "fluid"
+
+    def __init__(self, fluid: FluidSolver, alpha_sigma: float | None, alpha_dura: float | None):
+        super().__init__(fluid.petsc_options)
+        if alpha_sigma is not None and "fluid_velocity" not in fluid.outputs:
+            raise ValueError("fluid: Robin transmission on Sigma needs the Sigma coupling")
+        if alpha_dura is not None and fluid.K is None:
+            raise ValueError("fluid: Robin transmission on Gamma^d needs the dura coupling")
+        for what, a in (("alpha_sigma", alpha_sigma), ("alpha_dura", alpha_dura)):
+            if a is not None and not (math.isfinite(a) and a > 0):
+                raise ValueError(f"fluid: Robin weight {what} = {a!r} Pa s/m must be finite and > 0")
+        self.fluid = f = fluid
+        self.alpha_sigma, self.alpha_dura = alpha_sigma, alpha_dura
+        self.W, self.comm, self.dt, self.mode = f.W, f.comm, f.dt, f.mode
+        self.solution, self.previous = f.solution, f.previous
+        self.outputs = f.outputs
+        self.inputs = dict(f.inputs)
+        c, n, r, ds = f.c, f._n, f.c.r, f._ds
+        u3, v3 = c.vector(ufl.TrialFunctions(f.W)[0]), c.vector(ufl.TestFunctions(f.W)[0])
+        n3 = c.vector(n)
+        start = f.A.getOwnershipRange()[0]
+        new = PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN
+        A = (f.K if alpha_dura is not None else f.A).copy()
+        if alpha_sigma is not None:
+            sig = tuple(T.FACET[s] for s in f.sigma_tags)
+            N = assemble_matrix(alpha_sigma * ufl.dot(u3, n3) * ufl.dot(v3, n3) * r * ds(sig))
+            N.zeroRowsColumns((f._rows_all + start).astype(np.int32), diag=0.0)
+            A.axpy(1.0, N, structure=new)
+            B = N.matMult(f.outputs["fluid_velocity"].O.copy().transpose())  # P_Sigma: W <- V_aux
+            B.scale(-1.0)
+            self.inputs["robin_sigma_velocity"] = CouplingInput(
+                "robin_sigma_velocity", f.V_aux, f.outputs["fluid_velocity"].dofs, B, "m/s")
+        if alpha_dura is not None:
+            P_d = f._E_dura.copy().transpose()   # W <- V_aux at the Gamma^d dofs
+            M = assemble_matrix(alpha_dura * ufl.inner(u3, v3) * r * ds(T.FACET["dura"]))
+            M.zeroRowsColumns((f._rows_other + start).astype(np.int32), diag=0.0)
+            A.axpy(1.0, M, structure=new)
+            B_u = M.matMult(P_d)
+            B_u.scale(-1.0)
+            dofs = f.inputs["dura_velocity"].dofs
+            self.inputs["dura_velocity"] = CouplingInput("dura_velocity", f.V_aux, dofs, B_u, "m/s")
+            P_d.scale(-1.0)
+            self.inputs["robin_dura_reaction"] = CouplingInput(
+                "robin_dura_reaction", f.V_aux, dofs, P_d, f.outputs["dura_reaction"].units)
+        self.A = A
+
+    def rhs(self, t: float):
+        """The fluid's b(t); under Robin on Gamma^d its Gamma^d rows are the
+        full rows b_full (the Dirichlet split zeroes them)."""
+        b = self.fluid.rhs(t)
+        if self.alpha_dura is not None:
+            rows = self.fluid._rows_dura
+            arr = b.getArray()
+            arr[rows] = self.fluid._b_full.getArray(readonly=True)[rows]
+            b.setArray(arr)
+        return b
+
+    def advance(self):
+        self.fluid.advance()
+
+    def quantities(self) -> dict:
+        return self.fluid.quantities()
+
+    def checkpoint_functions(self) -> dict:
+        return self.fluid.checkpoint_functions()
+
 
 def _unroll(block_dofs, bs):
     block_dofs = np.asarray(block_dofs, dtype=np.int64)
