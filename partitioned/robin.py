@@ -156,10 +156,12 @@ def robin_config(cfg, scheme: str, alpha_sigma=None, alpha_dura=None) -> dict:
     return cfg
 
 
-def spectral_radius(solver, t: float, dense_limit: int = 600) -> tuple[float, complex]:
+def spectral_radius(solver, t: float, dense_limit: int = 600,
+                    restarts: int = 60) -> tuple[float, complex]:
     """(|lambda|_max, lambda) of one sweep's Jacobian: dense probing up to
     ``dense_limit`` interface values, ARPACK (implicitly restarted Arnoldi on
-    the sweep as a linear operator) beyond. One process."""
+    the sweep as a linear operator, at most ``restarts`` restarts of 40
+    vectors) beyond, power iteration if ARPACK converged on nothing. One process."""
     from partitioned import stability
     if solver.problem.comm.size != 1:
         raise RuntimeError("the interface spectrum is measured on one process")
@@ -169,10 +171,17 @@ def spectral_radius(solver, t: float, dense_limit: int = 600) -> tuple[float, co
         J, _ = stability.interface_jacobian(solver, t)
         lam = np.linalg.eigvals(J)
     else:
-        from scipy.sparse.linalg import LinearOperator, eigs
+        from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs
         op = LinearOperator((n, n), matvec=sweep.jacobian_action, dtype=np.float64)
-        lam = eigs(op, k=4, which="LM", ncv=min(n - 1, 40), tol=1e-6, maxiter=2000,
-                   return_eigenvectors=False, v0=np.random.default_rng(0).standard_normal(n))
+        try:
+            lam = eigs(op, k=4, which="LM", ncv=min(n - 1, 40), tol=1e-6, maxiter=restarts,
+                       return_eigenvectors=False, v0=np.random.default_rng(0).standard_normal(n))
+        except ArpackNoConvergence as exc:
+            # eigenvalues clustered near the largest modulus (the soft modes of
+            # Robin transmission sit just below 1): keep what has converged
+            lam = exc.eigenvalues
+            if len(lam) == 0:  # power iteration: a lower bound of the radius then
+                lam = np.array([stability.dominant_eigenvalue(solver, t, iterations=60)])
     k = int(np.argmax(np.abs(lam)))
     return float(abs(lam[k])), complex(lam[k])
 
@@ -221,3 +230,49 @@ def _with_auto(cfg, interface):
     cfg["solver"]["transmission"][interface] = "robin"
     cfg["solver"]["transmission"][f"alpha_{interface}"] = "auto"
     return cfg
+
+
+def robin_weights_report(cfg, problem, scheme="serial", factors=None, echo=print) -> dict:
+    """What ``partitioned stability CONFIG --robin-weights`` prints: the
+    spectral radius of the Dirichlet-Neumann map, then, per interface the
+    scene has, over alpha = factor x default (the other interface as in cfg);
+    returns {interface: best row}."""
+    from partitioned.compare import InitialState
+    initial = InitialState(problem)
+    dn, lam = contraction_factor(cfg, problem, scheme, initial=initial)
+    echo(f"{scheme} scheme, Dirichlet-Neumann: spectral radius {dn:.6g} "
+         f"(eigenvalue {lam.real:.5g}{lam.imag:+.3g}i)")
+    best = {}
+    for interface in ("sigma", "dura"):
+        if weights(_with_auto(cfg, interface), problem)[interface] is None:
+            continue
+        echo(f"Robin on {interface} (the other interface as configured):")
+        _, best[interface] = scan_weights(cfg, problem, scheme, factors, interface, echo)
+        b = best[interface]
+        echo(f"best alpha_{interface} = {b['alpha']:.4g} Pa s/m ({b['factor']:g} x default): "
+             f"spectral radius {b['radius']:.6g}")
+    return best
+
+
+def main(argv=None) -> int:
+    """``python -m partitioned.robin CONFIG [--set ...] [--scheme S] [--factors ...]``."""
+    import argparse
+
+    from partitioned.build import build_problem
+    from partitioned.config import load_config
+    from partitioned.scene import Scene
+    ap = argparse.ArgumentParser(prog="python -m partitioned.robin", description=robin_weights_report.__doc__)
+    ap.add_argument("config")
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--scheme", default="serial", choices=("serial", "parallel"))
+    ap.add_argument("--factors", type=float, nargs="*", help="alpha / default to try")
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config, args.overrides)
+    problem = build_problem(cfg, Scene.from_config(cfg))
+    robin_weights_report(cfg, problem, args.scheme, args.factors)
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+    sys.exit(main())

@@ -145,3 +145,73 @@ def test_two_processes_give_the_serial_answer(tmp_path):
     for r in results[2]["rows"][1:]:
         assert r["status"] == "ok"
         assert all(v <= 1e-7 for k, v in r.items() if k.startswith("error_") and k != "error_quantities")
+
+
+# ------------------------------------------------- Robin transmission (issue 8)
+ROBIN = ["solver.transmission.sigma=robin", "solver.transmission.dura=robin"]
+
+
+def test_robin_partitioned_equals_monolithic(scene, capsys):
+    """Robin transmission on every interface the scene has (default weights):
+    the Robin terms cancel at the fixed point, so converged partitioned steps
+    are the monolithic solution of the Dirichlet-Neumann blocks (the reference
+    never changes). Same regime and tolerance argument as above; serial and
+    parallel IQN-ILS (the Robin data are accelerated with the rest)."""
+    from partitioned import robin
+    name, cfg, problem = scene
+    cfg = robin._with_auto(robin._with_auto(cfg, "sigma"), "dura")
+    variants = [(s, {"type": "iqn-ils", "omega": 0.1}) for s in ("serial", "parallel")]
+    runs, rows = compare.compare(cfg, problem, variants, steps=STEPS, relative_tolerance=1e-10,
+                                 max_iterations=2000)
+    problem.set_transmission(None, None)
+    with capsys.disabled():
+        if MPI.COMM_WORLD.rank == 0:
+            w = robin.weights(cfg, problem)
+            print(f"\n{name}, Robin (alpha_sigma {w['sigma']}, alpha_dura {w['dura']} Pa s/m):")
+            for r in rows[1:]:
+                errs = [v for k, v in r.items() if k.startswith("error_") and k != "error_quantities"]
+                print(f"  {r['method']:20s} iterations/step {r['mean_iterations']:7.1f} (max "
+                      f"{r['max_iterations']:4d})  max rel. difference {max(errs, default=float('nan')):.1e}"
+                      f"  {r['status'][:60]}")
+    for r in rows[1:]:
+        assert r["status"] == "ok", (r["method"], r["status"])
+        assert r["steps"] == STEPS
+        for key, value in r.items():
+            if key.startswith("error_") and key != "error_quantities":
+                assert value <= 1e-7, (r["method"], key, value)
+
+
+@pytest.mark.mpi
+@pytest.mark.slow
+def test_two_processes_give_the_serial_answer_with_robin(tmp_path):
+    """As test_two_processes_give_the_serial_answer, with Robin transmission on
+    Sigma and Gamma^d: mpirun -n 2 gives the one-process quantities to 1e-10
+    and the monolithic solution to 1e-7."""
+    import json
+    import os
+    import subprocess
+    import sys
+    path, extra = SCENES["segment_axisymmetric"]
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
+               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+    results = {}
+    for n in (1, 2):
+        out = tmp_path / f"n{n}.json"
+        cmd = ["mpirun", "--oversubscribe", "-n", str(n), sys.executable,
+               str(Path(__file__).parent / "mpi_equivalence.py"), path, str(out)] + REGIME + extra + ROBIN
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        results[n] = json.loads(out.read_text())
+    for method, serial in results[1]["quantities"].items():
+        parallel = results[2]["quantities"][method]
+        assert len(parallel) == len(serial) == STEPS
+        for key in serial[0]:
+            if not key.startswith(ROBUST):
+                continue
+            scale = max(abs(q[key]) for q in serial)
+            for a, b in zip(serial, parallel):
+                assert abs(a[key] - b[key]) <= 1e-10 * scale, (method, key, a[key], b[key])
+    for res in results.values():
+        for r in res["rows"][1:]:
+            assert r["status"] == "ok", r["status"]
+            assert all(v <= 1e-7 for k, v in r.items() if k.startswith("error_") and k != "error_quantities")
