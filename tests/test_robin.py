@@ -86,7 +86,8 @@ def test_robin_moves_the_unstable_eigenvalues(segment, capsys):
     for a in ((None, None), (w["sigma"], w["dura"])):
         solver = make_solver(robin.robin_config(cfg, "serial", *a), problem, None)
         # power iteration: the dominant eigenvalue is isolated in both cases
-        # (DN: -4.3e3 vs -1.3e3 next; Robin: about -1.3 vs a cluster just below 1)
+        # (DN: -4.3e3 vs -1.3e3 next); with Robin the stiff modes are gone and what it
+        # finds is the cluster of soft modes just below 1 (a lower bound of the radius)
         radius.append(abs(stability.dominant_eigenvalue(solver, 0.0125, iterations=30)))
         initial.restore()
     dn, rb = radius
@@ -94,3 +95,27 @@ def test_robin_moves_the_unstable_eigenvalues(segment, capsys):
         print(f"\nspinal segment, serial: spectral radius DN {dn:.4g}, Robin (auto) {rb:.4g}")
     assert dn > 1e3
     assert rb < dn / 1e3
+
+
+@pytest.mark.fem
+def test_robin_equals_monolithic_at_the_seeds_parameters(segment, capsys):
+    """The spinal segment at the seed's dt, c and gamma with Robin on Sigma and
+    Gamma^d (default weights), serial IQN-ILS keeping its columns: converged
+    steps are the monolithic solution. Coupling tolerance 1e-10; the soft
+    modes of Robin transmission (eigenvalues ~1 - 1e-4, docs/robin.md) amplify
+    the residual into the iterate by up to ~1e2-1e3 here (6e-9 measured), so
+    1e-7 keeps a margin and still fails at once on any wrong block (O(1))."""
+    cfg, problem = segment
+    cfg = robin._with_auto(robin._with_auto(cfg, "sigma"), "dura")
+    qn = {"type": "iqn-ils", "omega": 0.01, "reuse": 1000, "max_columns": 5000,
+          "filter": "QR2", "filter_threshold": 1e-8, "scaling": "frozen"}
+    runs, rows = compare.compare(cfg, problem, [("serial", qn)], steps=3, relative_tolerance=1e-10,
+                                 max_iterations=1000)
+    problem.set_transmission(None, None)
+    r = rows[1]
+    errs = [v for k, v in r.items() if k.startswith("error_") and k != "error_quantities"]
+    with capsys.disabled():
+        print(f"\nspinal segment, seed's parameters, Robin + serial IQN-ILS: iterations "
+              f"{runs[1].iterations}, max rel. difference {max(errs, default=np.nan):.1e}")
+    assert r["status"] == "ok", r["status"]
+    assert max(errs) <= 1e-7
