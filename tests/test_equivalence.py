@@ -160,7 +160,10 @@ def test_robin_partitioned_equals_monolithic(scene, capsys):
     from partitioned import robin
     name, cfg, problem = scene
     cfg = robin._with_auto(robin._with_auto(cfg, "sigma"), "dura")
-    variants = [(s, {"type": "iqn-ils", "omega": 0.1}) for s in ("serial", "parallel")]
+    # every column kept: the map is the same in every step (as configs/cns.toml)
+    qn = {"type": "iqn-ils", "omega": 0.1, "reuse": 1000, "max_columns": 5000,
+          "filter_threshold": 1e-8, "scaling": "frozen"}
+    variants = [(s, qn) for s in ("serial", "parallel")]
     runs, rows = compare.compare(cfg, problem, variants, steps=STEPS, relative_tolerance=1e-10,
                                  max_iterations=2000)
     problem.set_transmission(None, None)
