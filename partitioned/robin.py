@@ -208,7 +208,7 @@ def scan_weights(cfg, problem, scheme="serial", factors=None, interface="sigma",
     from partitioned.compare import InitialState
     factors = list(factors if factors is not None else 10.0 ** np.arange(-3.0, 1.51, 0.5))
     base = weights(cfg, problem)
-    auto = weights(_with_auto(cfg, interface), problem)[interface]
+    auto = weights(with_auto(cfg, interface), problem)[interface]
     if auto is None:
         raise ValueError(f"the scene has no {interface} interface")
     initial = InitialState(problem)
@@ -225,10 +225,13 @@ def scan_weights(cfg, problem, scheme="serial", factors=None, interface="sigma",
     return rows, best
 
 
-def _with_auto(cfg, interface):
+def with_auto(cfg, interfaces=("sigma", "dura")):
+    """A copy of cfg with Robin transmission and the default weight on the
+    given interfaces."""
     cfg = copy.deepcopy(cfg)
-    cfg["solver"]["transmission"][interface] = "robin"
-    cfg["solver"]["transmission"][f"alpha_{interface}"] = "auto"
+    for interface in ((interfaces,) if isinstance(interfaces, str) else interfaces):
+        cfg["solver"]["transmission"][interface] = "robin"
+        cfg["solver"]["transmission"][f"alpha_{interface}"] = "auto"
     return cfg
 
 
@@ -244,7 +247,7 @@ def robin_weights_report(cfg, problem, scheme="serial", factors=None, echo=print
          f"(eigenvalue {lam.real:.5g}{lam.imag:+.3g}i)")
     best = {}
     for interface in ("sigma", "dura"):
-        if weights(_with_auto(cfg, interface), problem)[interface] is None:
+        if weights(with_auto(cfg, interface), problem)[interface] is None:
             continue
         echo(f"Robin on {interface} (the other interface as configured):")
         _, best[interface] = scan_weights(cfg, problem, scheme, factors, interface, echo)

@@ -159,7 +159,7 @@ def test_robin_partitioned_equals_monolithic(scene, capsys):
     parallel IQN-ILS (the Robin data are accelerated with the rest)."""
     from partitioned import robin
     name, cfg, problem = scene
-    cfg = robin._with_auto(robin._with_auto(cfg, "sigma"), "dura")
+    cfg = robin.with_auto(cfg)
     # every column kept: the map is the same in every step (as configs/cns.toml)
     qn = {"type": "iqn-ils", "omega": 0.1, "reuse": 1000, "max_columns": 5000,
           "filter_threshold": 1e-8, "scaling": "frozen"}

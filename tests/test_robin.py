@@ -66,7 +66,7 @@ def test_sigma_depth_and_auto_weights(segment):
     assert h == pytest.approx(R * L / (2 * L + R), rel=1e-9)
     w = robin.weights(robin.robin_config(cfg, "serial", None, None), problem)
     assert w == {"sigma": None, "dura": None}
-    w = robin.weights(robin._with_auto(robin._with_auto(cfg, "sigma"), "dura"), problem)
+    w = robin.weights(robin.with_auto(cfg), problem)
     assert w["sigma"] == pytest.approx(robin.undrained_modulus(cfg["parameters"]) * 0.0125 / h)
     assert w["dura"] == pytest.approx(109185.45, rel=1e-6)
 
@@ -81,7 +81,7 @@ def test_robin_moves_the_unstable_eigenvalues(segment, capsys):
     from partitioned.timeloop import make_solver
     cfg, problem = segment
     initial = compare.InitialState(problem)
-    w = robin.weights(robin._with_auto(robin._with_auto(cfg, "sigma"), "dura"), problem)
+    w = robin.weights(robin.with_auto(cfg), problem)
     radius = []
     for a in ((None, None), (w["sigma"], w["dura"])):
         solver = make_solver(robin.robin_config(cfg, "serial", *a), problem, None)
@@ -106,7 +106,7 @@ def test_robin_equals_monolithic_at_the_seeds_parameters(segment, capsys):
     the residual into the iterate by up to ~1e2-1e3 here (6e-9 measured), so
     1e-7 keeps a margin and still fails at once on any wrong block (O(1))."""
     cfg, problem = segment
-    cfg = robin._with_auto(robin._with_auto(cfg, "sigma"), "dura")
+    cfg = robin.with_auto(cfg)
     qn = {"type": "iqn-ils", "omega": 0.01, "reuse": 1000, "max_columns": 5000,
           "filter": "QR2", "filter_threshold": 1e-8, "scaling": "frozen"}
     runs, rows = compare.compare(cfg, problem, [("serial", qn)], steps=3, relative_tolerance=1e-10,
