@@ -38,6 +38,8 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
         subs["fluid"] = FluidSolver(sub, mode, params, dt, terms={
             "traction": traction,
             "trabecular_resistance": phys["trabecular_resistance"],
+            "trabecular_regions": ("cranial_sas", "cisterns") if phys["trabecular_cisterns"]
+                                  else ("cranial_sas",),
             "injection": phys["injection"],
             "absorption": phys["absorption_valve"],
             "sigma": phys["poroelastic"],   # rigid tissue: Sigma is a no-slip wall
@@ -52,6 +54,8 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
         present = {n for n in T.FACET if tag_present(bundle.facet_tags, T.FACET[n])}
         clamped = [n for n in ("cord_cranial_end", "porous_outer") if n in present]
         terms = {"blood_inflow": phys["blood_inflow"], "winkler_supports": phys["winkler_supports"],
+                 "winkler_direction": {"sigma_brain_stem": phys["winkler_brain_stem"],
+                                       "sigma_spinal": phys["winkler_spinal"]},
                  "clamped": clamped}
         if not phys["fluid"]:  # tissue only: CSF at rest pressure on Sigma
             terms["drained"] = [n for n in SIGMA_NAMES if n in present]

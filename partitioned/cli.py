@@ -55,6 +55,9 @@ def cmd_run(args) -> int:
         print(scene.describe())
     outdir = Path(cfg["output"]["directory"])
     bundle = _mesh(cfg, outdir / "mesh")
+    if cfg["protocol"]["kind"] != "none":   # the seed's study (partitioned/physiology.py)
+        from partitioned import physiology
+        return physiology.run(cfg, scene, bundle)
     from partitioned import timeloop
     return timeloop.run(cfg, scene, bundle)
 

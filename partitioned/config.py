@@ -116,6 +116,17 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "dura": Key((bool,), True, "spinal dura membrane subsolver; false = rigid dura"),
         "trabecular_resistance": Key(AUTO_BOOL, "auto", "Brinkman drag of the cranial trabeculae"),
         "winkler_supports": Key(AUTO_BOOL, "auto", "elastic supports f^W on Sigma"),
+        # the seed's supports on Sigma^b and Sigma^s are normal-only; on a straight
+        # canal that leaves the column free to slide axially (docs/model.md)
+        "winkler_brain_stem": Key((str,), "full", "direction of the support k^c on Sigma^b: "
+                                  "normal = the seed's -k^c (n x n) d, full = -k^c d as the seed "
+                                  "has on Sigma^c (the same trabeculae; axial restraint of the "
+                                  "straight stem)", choices=("normal", "full")),
+        "winkler_spinal": Key((str,), "normal", "direction of the support k^s on Sigma^s: "
+                              "normal = the seed's, full = -k^s d", choices=("normal", "full")),
+        "trabecular_cisterns": Key((bool,), False, "Brinkman drag also in the basal cisterns "
+                                   "(true: the seed's trabecular cranial SAS throughout, on the "
+                                   "same mesh; false: open cisterns)"),
         "blood_inflow": Key(AUTO_BOOL, "auto", "cardiac ISF source g in the parenchyma"),
         "injection": Key((bool,), False, "intrathecal injection source in Omega^{f,injt}"),
         "absorption_valve": Key((bool,), False, "one-way absorption sink in Omega^{f,absp}"),
@@ -149,6 +160,25 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                  "residual taken as divergence", check=lambda v: None if v > 1 else "must be > 1"),
         "acceleration": Key((dict,), {}, "acceleration section (type, omega, ...)"),
         "petsc_options": Key((dict,), {}, "PETSc options passed to every subsolver's KSP"),
+    },
+    "protocol": {
+        "kind": Key((str,), "none", "the seed's study: none = run time.* as given; "
+                    "physiological = cardiac cycles from rest until periodic, then a checkpoint; "
+                    "injection = from that checkpoint, injection and relaxation with the "
+                    "measured valve threshold", choices=("none", "physiological", "injection")),
+        "max_cycles": Key((int,), 20, "physiological: cycles at most (time.cycles is ignored)",
+                          check=_positive),
+        "min_cycles": Key((int,), 2, "physiological: cycles at least (a change needs two)",
+                          check=lambda v: None if v >= 2 else "must be >= 2"),
+        "monitored": Key((list,), ["poroelastic.icp", "fluid.flow_rate_foramen_magnum",
+                                   "fluid.flow_rate_level_C2", "fluid.flow_rate_level_T10",
+                                   "poroelastic.displacement_C2", "dura.volume_change"],
+                         "quantities whose cycle-to-cycle change decides periodicity "
+                         "(time.periodicity_tolerance)"),
+        "checkpoint": Key((str,), "{directory}/periodic_state.h5",
+                          "physiological: where the periodic state is written"),
+        "initial_state": Key((str,), "", "injection: the physiological run's checkpoint "
+                             "(its time is this run's t = 0)"),
     },
     "output": {
         "directory": Key((str,), "results/{name}", "where results are written"),
@@ -255,6 +285,7 @@ def validate(raw: dict) -> dict:
     _check_output(cfg)
     _resolve_physics(cfg)
     cfg["output"]["directory"] = cfg["output"]["directory"].format(name=cfg["scene"]["name"])
+    _check_protocol(cfg)
     return cfg
 
 
@@ -291,6 +322,35 @@ def _check_output(cfg):
     for q in cfg["output"]["quantities"]:
         if q not in QUANTITIES:
             raise ConfigError(f"unknown quantity {q!r} in output.quantities" + _nearest(q, QUANTITIES))
+
+
+def _check_protocol(cfg):
+    pro = cfg["protocol"]
+    pro["checkpoint"] = pro["checkpoint"].format(directory=cfg["output"]["directory"],
+                                                 name=cfg["scene"]["name"])
+    if pro["min_cycles"] > pro["max_cycles"]:
+        raise ConfigError(f"protocol.min_cycles = {pro['min_cycles']} > protocol.max_cycles = "
+                          f"{pro['max_cycles']}")
+    if pro["kind"] == "none":
+        return
+    period, dt = cfg["time"]["cycle_period"], cfg["time"]["dt"]
+    if abs(period / dt - round(period / dt)) > 1e-9 * period / dt:
+        raise ConfigError(f"protocol.kind = {pro['kind']!r} compares whole cycles: "
+                          f"time.cycle_period = {period} s must be a multiple of time.dt = {dt} s")
+    if pro["kind"] == "injection":
+        if not pro["initial_state"]:
+            raise ConfigError("protocol.kind = 'injection' needs protocol.initial_state, the "
+                              "checkpoint of the physiological run (protocol.kind = "
+                              "'physiological' writes it)")
+        if not Path(pro["initial_state"]).is_file():
+            raise ConfigError(f"protocol.initial_state = {pro['initial_state']!r}: no such file; "
+                              "run the physiological scene first (configs/cns_physiological.toml)")
+        if not (cfg["physics"]["injection"] and cfg["physics"]["absorption_valve"]):
+            raise ConfigError("protocol.kind = 'injection' needs physics.injection = true and "
+                              "physics.absorption_valve = true")
+        if cfg["time"]["start_time"] != 0.0:
+            raise ConfigError("protocol.kind = 'injection' counts time from the checkpoint: "
+                              "time.start_time must be 0")
 
 
 def end_time(cfg) -> float:
@@ -362,7 +422,8 @@ def _resolve_physics(cfg):
                               f"site outside the spinal SAS (it must lie {height / 2:g} .. "
                               f"{length - height / 2:g} m below the foramen magnum)")
     par, t = cfg["parameters"], cfg["time"]
-    if phys["absorption_valve"] and math.isnan(par["absorption_threshold"]) \
+    from_checkpoint = cfg["protocol"]["kind"] == "injection"   # threshold stored there
+    if phys["absorption_valve"] and math.isnan(par["absorption_threshold"]) and not from_checkpoint \
             and par["injection_start"] < t["start_time"] + t["cycle_period"]:
         raise ConfigError("parameters.absorption_threshold = nan is measured as the maximum CSF "
                           "pressure over the last physiological cycle before the injection, so "

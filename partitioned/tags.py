@@ -15,6 +15,9 @@ CELL = {
     "spinal_sas": 3,          # Omega^{f,s}
     "injection": 4,           # Omega^{f,injt}, inside the spinal SAS at L2
     "absorption": 5,          # Omega^{f,absp}, inside the upper cranial SAS
+    "cisterns": 6,            # basal cisterns (cisterna magna, pontine cistern): cranial
+                              # CSF above the foramen magnum without trabeculae (not in the
+                              # seed, whose Omega^{f,c} is trabecular everywhere; docs/model.md)
     "parenchyma": 11,         # Omega^{p,b}
     "brain_stem": 12,
     "spinal_cord": 13,        # Omega^{p,s}
@@ -22,11 +25,12 @@ CELL = {
 
 # Regions as unions of cell tags.
 REGIONS = {
-    "fluid": ("ventricles", "cranial_sas", "spinal_sas", "injection", "absorption"),
+    "fluid": ("ventricles", "cranial_sas", "spinal_sas", "injection", "absorption", "cisterns"),
     "porous": ("parenchyma", "brain_stem", "spinal_cord"),
     "ventricles": ("ventricles",),
     "cranial_sas": ("cranial_sas", "absorption"),
     "spinal_sas": ("spinal_sas", "injection"),
+    "cisterns": ("cisterns",),
     "injection": ("injection",),
     "absorption": ("absorption",),
     "parenchyma": ("parenchyma",),

@@ -92,6 +92,9 @@ class FluidSolver(Subsolver):
 
         * ``trabecular_resistance`` (alias ``brinkman``) [present cranial_sas /
           absorption cells] - needs rigid_wall facets for n^c;
+        * ``trabecular_regions`` [("cranial_sas",)]: the regions (names of
+          ``partitioned.tags.REGIONS``) where the Brinkman drag and n^c live;
+          add "cisterns" for the seed's trabecular SAS throughout;
         * ``injection`` [present injection cells]; ``absorption`` [present
           absorption cells] (0D input ``absorption_rate``);
         * ``sigma`` [present sigma_* facets]: True couples to the porous
@@ -157,10 +160,11 @@ class FluidSolver(Subsolver):
         }
         self.traction_functions: dict[str, Callable[[float], float]] = dict(terms.get("traction", {}))
         self.axial = int(terms.get("axial_direction", 1))
+        self.trabecular_regions = tuple(terms.get("trabecular_regions", ("cranial_sas",)))
         verification = terms.get("verification_forcing")
         known = {"trabecular_resistance", "injection", "absorption", "sigma", "dura",
                  "open_parallel_flow", "pin_pressure", "traction", "axial_direction",
-                 "verification_forcing"}
+                 "verification_forcing", "trabecular_regions"}
         unknown = set(terms) - known
         if unknown:
             raise ValueError(f"fluid: unknown terms {sorted(unknown)}; known: {sorted(known)}")
@@ -269,7 +273,7 @@ class FluidSolver(Subsolver):
             self.n_c = self._trabecular_direction()
             Rt = mu * ((1.0 / kl) * c.normal_projector(self.n_c)
                        + (1.0 / kt) * c.tangent_projector(self.n_c))
-            cranial = self._present_cells("cranial_sas")
+            cranial = tuple(v for reg in self.trabecular_regions for v in self._present_cells(reg))
             a = a + ufl.inner(ufl.dot(Rt, u3), v3) * r * dx(cranial)
         n = ufl.FacetNormal(mesh)
         self._n = n
@@ -395,8 +399,14 @@ class FluidSolver(Subsolver):
             pm = assemble_vector((1.0 / area) * (q('+') * r * dS(tag) + q * r * ds(tag)))
             self._qoi_vectors[f"flow_rate_{name}"] = (flux, 0.0)
             self._qoi_vectors[f"mean_pressure_{name}"] = (pm, self.params["rest_pressure"])
-        if self._absorption_O is not None:
-            self._qoi_vectors["mean_pressure_absorption"] = (self._absorption_O,
+        absorption_mean = self._absorption_O
+        if absorption_mean is None and has_cell("absorption"):
+            # without the valve too: its threshold is measured in the physiological run
+            absp = self._present_cells("absorption")
+            absorption_mean = assemble_vector(q * r * dx(absp))
+            absorption_mean.scale(self.c.revolution / self._volume(dx(absp)))
+        if absorption_mean is not None:
+            self._qoi_vectors["mean_pressure_absorption"] = (absorption_mean,
                                                              self.params["rest_pressure"])
         self.fluid_volume = self._volume(dx)
 
@@ -509,7 +519,8 @@ class FluidSolver(Subsolver):
         nc = dolfinx.fem.Function(Vc, name="trabecular_direction")
         n_owned_cells = mesh.topology.index_map(tdim).size_local
         region = np.concatenate([self.cell_tags.indices[self.cell_tags.values == val]
-                                 for val in T.cell_values("cranial_sas")]).astype(np.int32)
+                                 for reg in self.trabecular_regions
+                                 for val in T.cell_values(reg)]).astype(np.int32)
         region = region[region < n_owned_cells]
         direction = np.zeros((region.size, gdim))
         if region.size:

@@ -23,7 +23,9 @@ coupled weak form gives
 * Darcy flux ``+int q (u^f - (d - d_n)/dt) . n^f`` (DESIGN sec. 5: the seed's
   d^d there means d^p);
 * Winkler supports f^W: ``-k^c d`` on sigma_cranial, ``-k^c (n x n) d`` on
-  sigma_brain_stem, ``-k^s (n x n) d`` on sigma_spinal.
+  sigma_brain_stem, ``-k^s (n x n) d`` on sigma_spinal (the seed's; each
+  part's direction can be switched to the full vector, terms
+  ``winkler_direction``).
 
 Sign convention of the assembled rows (say so, because the monolithic
 assembly inherits it): the displacement row is the seed's momentum equation
@@ -69,12 +71,14 @@ from subsolvers.base import (CouplingInput, CouplingOutput, MissingTagError,
                              require_tags, tag_present, zero_rows)
 from subsolvers.coordinates import Coordinates
 
-# Winkler support on each Sigma part: (parameter name, normal only?)
+# Winkler support on each Sigma part: (parameter name, the seed's direction:
+# "full" = -k d, "normal" = -k (n x n) d); terms["winkler_direction"] overrides it
 WINKLER = {
-    "sigma_cranial": ("trabecular_stiffness", False),
-    "sigma_brain_stem": ("trabecular_stiffness", True),
-    "sigma_spinal": ("spinal_microstructure_stiffness", True),
+    "sigma_cranial": ("trabecular_stiffness", "full"),
+    "sigma_brain_stem": ("trabecular_stiffness", "normal"),
+    "sigma_spinal": ("spinal_microstructure_stiffness", "normal"),
 }
+WINKLER_DIRECTIONS = ("normal", "full")
 REGION_MODULUS = {
     "parenchyma": "parenchyma_youngs_modulus",
     "brain_stem": "brain_stem_youngs_modulus",
@@ -130,6 +134,9 @@ class PoroelasticSolver(Subsolver):
     dt : time step [s].
     terms : optional switches and extra data:
         ``winkler_supports`` (bool, default True);
+        ``winkler_direction``: {sigma part: "normal" | "full"}, overriding the
+        seed's direction of :data:`WINKLER` on that part (an axial restraint
+        of a straight column: "full" on sigma_brain_stem);
         ``blood_inflow`` (bool, default: True when parenchyma cells exist);
         ``clamped``: facet names with d = 0;
         ``roller``: [(facet name, component)] with d_component = 0;
@@ -192,6 +199,13 @@ class PoroelasticSolver(Subsolver):
         self.use_blood = bool(use_blood)
         self._blood_inflow = blood_inflow
         use_winkler = bool(terms.get("winkler_supports", True))
+        directions = {s: d for s, (_, d) in WINKLER.items()}
+        for s, d in dict(terms.get("winkler_direction", {}) or {}).items():
+            if s not in WINKLER or d not in WINKLER_DIRECTIONS:
+                raise ValueError(f"poroelastic: winkler_direction {s!r} = {d!r}; parts "
+                                 f"{sorted(WINKLER)}, directions {WINKLER_DIRECTIONS}")
+            directions[s] = d
+        self.winkler_direction = directions
         self.sigma = [s for s in T.SIGMA if tag_present(ft, T.FACET[s])]
         names = list(terms.get("clamped", ())) + list(terms.get("drained", ())) \
             + [f for f, _ in terms.get("roller", ())] \
@@ -276,9 +290,8 @@ class PoroelasticSolver(Subsolver):
                     - dt * q * ufl.dot(uf, n)) * r * dsi
             Bform = term if Bform is None else Bform + term
             if use_winkler and s in WINKLER:
-                key, normal_only = WINKLER[s]
-                k = prm[key]
-                if normal_only:
+                k = prm[WINKLER[s][0]]
+                if directions[s] == "normal":
                     a += k * ufl.dot(w, n) * ufl.dot(d, n) * r * dsi
                 else:
                     a += k * ufl.dot(w, d) * r * dsi

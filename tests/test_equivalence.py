@@ -42,7 +42,7 @@ SCENES = {
     "segment_3d": ("configs/spinal_segment_3d.toml", [
         "geometry.refinement=0", "geometry.dimensions.length=0.02", "geometry.dimensions.cord_gap=0.004",
         "geometry.dimensions.h=0.0025"]),
-    "cns_injection_valve_open": ("configs/cns_injection.toml", [
+    "cns_injection_valve_open": ("configs/cns_injection_1ml.toml", ["protocol.kind=none",
         # the dura's added mass (at small dt) and the brain's undrained modes
         # (at large dt) both grow on the full CNS: a stiffer dura and a more
         # compressible, more compliant tissue keep every method converging

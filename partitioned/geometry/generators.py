@@ -25,7 +25,7 @@ import numpy as np
 from .. import tags
 
 # Bump when a generator changes its output: part of the cache key.
-GENERATOR_VERSION = "4"
+GENERATOR_VERSION = "5"
 
 LEVELS = tuple(lv for lv in tags.SPINAL_LEVELS)  # cross-sections (L2 = injection)
 
@@ -51,6 +51,10 @@ DEFAULTS = {
         "dura_length": 0.600,              # below FM, closed by Gamma^e
         "injection_depth": tags.LEVEL_DEPTH["L2"], "injection_height": 0.010,
         "absorption_angle": 60.0,          # deg: SAS above this elevation
+        # basal cisterns (option cisterns = "basal"): the cranial CSF below this
+        # height above the foramen magnum; 20 mm keeps the cut 3 mm clear of the
+        # brain's lowest point (fm_below_brain = 23 mm)
+        "cistern_height": 0.020,
         # mesh sizes at refinement 0, mesh_size 1
         "h_sas": 0.00325 / 3.0, "h_channel": 0.0015 / 2.0, "h_max": 0.008,
     },
@@ -69,7 +73,9 @@ DEFAULTS = {
 }
 
 OPTIONS = {
-    "cns": {},
+    # cisterns: "basal" tags the cranial CSF just above the foramen magnum as
+    # Omega^{f,cis} (no trabeculae); "none" is the seed's trabecular SAS throughout
+    "cns": {"cisterns": ("basal", "none")},
     "spinal_canal": {"ends": ("closed", "open", "cranial_open")},
     "box": {"fluid_region": ("spinal_sas", "cranial_sas"),
             "porous_region": ("spinal_cord", "parenchyma", "brain_stem"),
@@ -77,7 +83,7 @@ OPTIONS = {
     "channel": {"fluid_region": ("spinal_sas", "cranial_sas")},
 }
 OPTION_DEFAULTS = {
-    "cns": {},
+    "cns": {"cisterns": "basal"},
     "spinal_canal": {"ends": "closed"},
     "box": {"fluid_region": "spinal_sas", "porous_region": "spinal_cord", "fluid_top": "wall"},
     "channel": {"fluid_region": "spinal_sas"},
@@ -129,8 +135,9 @@ class CNSProfile:
     revolved, be a disc-shaped slit cutting the brain into two pieces.
     """
 
-    def __init__(self, d):
+    def __init__(self, d, opts=None):
         self.d = d
+        self.cisterns = (opts or OPTION_DEFAULTS["cns"])["cisterns"] == "basal"
         a, c, t = d["brain_r"], d["brain_z"], d["sas_thickness"]
         self.a, self.c, self.A, self.C = a, c, a + t, c + t
         self.z_fm = -(c + d["fm_below_brain"])
@@ -138,6 +145,7 @@ class CNSProfile:
         self.z_end = self.z_fm - d["dura_length"]
         self.z_cord_end = self.z_fm - d["cord_length"]
         self.z_stem_top = -c + 0.01 * c / 0.062
+        self.z_cis = self.z_fm + d["cistern_height"]
         th = -math.acos(d["funnel_r"] / self.A)
         self.P_j = (d["funnel_r"], self.C * math.sin(th))
         self.theta_j = th
@@ -170,6 +178,11 @@ class CNSProfile:
         s = (z - self.z_stem_top) / (self.z_fm - self.z_stem_top)
         return np.where((z >= self.z_fm) & (z <= self.z_stem_top), r0 + s * (r1 - r0), 0.0)
 
+    def funnel_radius(self, z) -> float:
+        """r of the skull/funnel line (P_j -> foramen magnum) at height z."""
+        (r0, z0), r1 = self.P_j, self.d["fm_radius"]
+        return float(r0 + (z - z0) / (self.z_fm - z0) * (r1 - r0))
+
     def dura_radius(self, z):
         d = self.d
         return np.interp(z, [self.z_end, self.z_tr, self.z_fm], [d["dura_radius"], d["dura_radius"], d["fm_radius"]])
@@ -195,6 +208,11 @@ class CNSProfile:
         z = self.P_j[1] + s * (self.z_fm - self.P_j[1])
         if np.any((r / self.a) ** 2 + (z / self.c) ** 2 <= 1.0):
             problems.append("funnel line cuts the brain (increase funnel_r or fm_below_brain)")
+        if self.cisterns and not (0 < d["cistern_height"] and self.z_cis < -self.c
+                                  and self.z_cis < self.P_j[1]):
+            problems.append("cistern_height must be > 0 and put the cisterns' top below the "
+                            f"brain and the skull/funnel junction (< {-self.c - self.z_fm:g} m "
+                            "above the foramen magnum)")
         zi = self.z_fm - d["injection_depth"]
         if not self.z_end < zi - d["injection_height"] / 2 or zi + d["injection_height"] / 2 > self.z_tr:
             problems.append("injection band outside the spinal canal")
@@ -216,6 +234,8 @@ class CNSProfile:
         cran = z > self.z_fm
         out[cran] = "cranial_sas"
         out[cran & (side > 0)] = "absorption"   # left of the outward ray = above
+        if self.cisterns:
+            out[cran & (z < self.z_cis)] = "cisterns"
         out[(z > self.z_inj[0]) & (z < self.z_inj[1])] = "injection"
         out[in_cord] = "spinal_cord"
         out[in_stem] = "brain_stem"
@@ -312,6 +332,9 @@ class CNSProfile:
 
         lines = [_line(occ, (d["stem_radius_fm"], self.z_fm), (d["fm_radius"], self.z_fm))]
         lines.append(_line(occ, *self.abs_line))
+        if self.cisterns:   # the cisterns' top: stem surface -> funnel wall
+            lines.append(_line(occ, (float(self.stem_radius(np.array(self.z_cis))), self.z_cis),
+                               (self.funnel_radius(self.z_cis), self.z_cis)))
         zs = list(self.level_z.values()) + list(self.z_inj)
         for zl in zs:
             r0 = float(self.cord_radius(np.array(zl)))
@@ -474,7 +497,7 @@ class BoxGeometry:
 
 def make_profile(generator, mode, dims, opts):
     if generator == "cns":
-        return CNSProfile(dims)
+        return CNSProfile(dims, opts)
     if generator == "spinal_canal":
         return CanalProfile(dims, opts)
     if generator == "channel":

@@ -1,0 +1,634 @@
+"""Quantities, figures and the report of the seed's study
+(:mod:`partitioned.physiology`): every number set beside the seed's (Li, Feng
+& Gomez, "Results") and the literature ranges of DESIGN sec. 6, plus the 0D
+cross-check (compliance and absorption time constant).
+
+Conventions: flow rates [mL/s] positive caudocranial (so the seed's "peak
+craniocaudal flow" is a minimum), pressures absolute [Pa], displacements
+positive caudocranial [mm], depths below the foramen magnum [m]. The
+analysed cycle is the last whole cycle of the series.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from partitioned import parameters as P
+from partitioned import tags as T
+
+ML = 1e-6
+SECTIONS = ("foramen_magnum",) + tuple(f"level_{lv}" for lv in T.SPINAL_LEVELS)
+DEPTH = {"foramen_magnum": 0.0, **{f"level_{lv}": d for lv, d in T.LEVEL_DEPTH.items()}}
+CORD_LEVELS = ("C2", "C3", "C5", "C6", "T5", "L1")
+FLOW_LEVELS = ("C2", "T1", "T5", "T10", "L3")
+
+#: the seed's numbers (its "Results")
+SEED = {
+    "pws": 6.47, "icp_rise_1ml": 161.4, "icp_rise_5ml": 784.5, "ratio": 4.84,
+    "cord_peak_mm": 0.45,
+    "cord_p2p_velocity": {"C2": 7.36, "C3": 5.70, "C5": 3.94, "C6": 3.58},
+    "relative_pressure": 150.0,
+}
+#: the issue's acceptance ranges / DESIGN sec. 6 (and their source)
+RANGES = {
+    "pws": (1.19, 9.19, "in vivo range (seed, after Putluru 2025)"),
+    "cord_peak_C2_mm": (0.2, 0.9, "issue 9"),
+    "cord_p2p_C2": (3.0, 12.0, "issue 9; in vivo 5.8 +- 2.0 mm/s at C2/C3 (Wolf 2023)"),
+    "sv_ratio": (0.25, math.inf, "issue 9: CSF stroke volume at FM and C2 >= 25 % of blood's"),
+    "area_change": (0.5, 1.0, "seed: ~1 % cervical/lumbar, 0.5-1 % thoracic"),
+    "rise_factor": (0.75, 1.25, "issue 9: within +-25 % of the seed's"),
+    "ratio": (4.5, 5.0, "issue 9: slightly sublinear"),
+}
+
+
+# --------------------------------------------------------------- helpers
+def _cycle(data: dict, n: int, which: int = -1) -> dict:
+    a = len(data["time"]) + which * n if which < 0 else which * n
+    return {k: v[a:a + n] for k, v in data.items()}
+
+
+def _peak_time(t: np.ndarray, q: np.ndarray) -> float:
+    """Time of the minimum of q, refined by a parabola through its neighbours."""
+    i = int(np.argmin(q))
+    if 0 < i < len(q) - 1:
+        y0, y1, y2 = q[i - 1], q[i], q[i + 1]
+        den = y0 - 2 * y1 + y2
+        if den > 0:
+            return float(t[i] + 0.5 * (y0 - y2) / den * (t[1] - t[0]))
+    return float(t[i])
+
+
+def linear_fit(x, y) -> tuple[float, float, float]:
+    """(slope, intercept, r^2) of the least-squares line y = a x + b."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    a, b = np.polyfit(x, y, 1)
+    res = y - (a * x + b)
+    tot = float(((y - y.mean()) ** 2).sum())
+    return float(a), float(b), (1.0 - float((res ** 2).sum()) / tot) if tot > 0 else math.nan
+
+
+def pulse_wave_speed(t: np.ndarray, flows: dict, period: float) -> dict:
+    """Peak craniocaudal flow instants per level (unwrapped within half a
+    period of the first level) and the fitted line depth = PWS t + b."""
+    names = list(flows)
+    tp = np.array([_peak_time(t, flows[n]) for n in names])
+    ref = tp[0]
+    tp = ref + (tp - ref + 0.5 * period) % period - 0.5 * period
+    depth = np.array([DEPTH[n] for n in names])
+    slope, icpt, r2 = linear_fit(tp, depth)
+    return {"levels": [n.replace("level_", "") for n in names], "peak times [s]": tp.tolist(),
+            "depths [m]": depth.tolist(), "pws [m/s]": slope, "intercept [m]": icpt, "r2": r2,
+            "monotonic peak times": bool(np.all(np.diff(tp) >= 0))}
+
+
+def compliance_0d(params: dict, profile_dims: dict | None = None) -> dict:
+    """0D estimates from the parameters alone: brain storage c V^p, the
+    spinal dural tube's compliance (membrane hoop stiffness in plane stress
+    with the axial strain held, plus the epidural support k^e), the
+    Moens-Korteweg wave speed of the tube and the RC time constant C/beta."""
+    from partitioned.geometry import default_dimensions
+    d = {**default_dimensions("cns"), **(profile_dims or {})}
+    a, L = d["dura_radius"], d["dura_length"]
+    E, nu, xi = params["dura_youngs_modulus"], params["dura_poisson_ratio"], params["dura_thickness"]
+    k_w = E * xi / ((1 - nu ** 2) * a ** 2) + P.epidural_support(params)   # [Pa/m]
+    dAdp = 2 * math.pi * a / k_w                                          # [m^2/Pa]
+    V_p = 4.0 / 3.0 * math.pi * d["brain_r"] ** 2 * d["brain_z"]
+    C_brain = params["storage_coefficient"] * V_p
+    C_spine = dAdp * L
+    out = {"brain storage c V^p [mL/Pa]": C_brain / ML, "dural tube [mL/Pa]": C_spine / ML,
+           "total C [mL/Pa]": (C_brain + C_spine) / ML,
+           "time constant C/beta [s]": (C_brain + C_spine) / params["absorption_coefficient"]}
+    for name, rc in (("cervical", d["cord_radius_cervical"]), ("thoracic", d["cord_radius_thoracic"])):
+        A = math.pi * (a ** 2 - rc ** 2)
+        out[f"Moens-Korteweg PWS {name} [m/s]"] = math.sqrt(A / (params["fluid_density"] * dAdp))
+    return out
+
+
+# ---------------------------------------------------------- physiological
+def analyse_physiological(data: dict, cfg: dict, n: int) -> dict:
+    period, dt = cfg["time"]["cycle_period"], cfg["time"]["dt"]
+    c = _cycle(data, n)
+    t = c["time"] - (c["time"][0] - dt)          # time in the cycle, dt .. T
+    out = {"analysed cycle": [float(c["time"][0] - dt), float(c["time"][-1])]}
+    qb = c["blood_inflow"] / ML
+    q_fm = c["fluid.flow_rate_foramen_magnum"] / ML
+    sv_blood = 0.5 * float(np.abs(qb).sum()) * dt
+    out["blood"] = {"stroke volume [mL]": sv_blood, "peak inflow [mL/s]": float(qb.max())}
+    flows = {s: c[f"fluid.flow_rate_{s}"] / ML for s in SECTIONS if f"fluid.flow_rate_{s}" in c}
+    sv = {s.replace("level_", ""): 0.5 * float(np.abs(q).sum()) * dt for s, q in flows.items()}
+    out["stroke volume [mL]"] = sv
+    out["stroke volume / blood stroke volume"] = {k: v / sv_blood for k, v in sv.items()}
+    out["foramen magnum"] = {"peak craniocaudal flow [mL/s]": float(-q_fm.min()),
+                             "peak caudocranial flow [mL/s]": float(q_fm.max()),
+                             "net volume over the cycle [mL]": float(q_fm.sum() * dt),
+                             "lag of peak craniocaudal flow behind peak blood inflow [s]":
+                                 _peak_time(t, q_fm) - float(t[int(np.argmax(qb))])}
+    spinal = {s: q for s, q in flows.items() if s != "foramen_magnum"}
+    out["pulse wave"] = pulse_wave_speed(t, spinal, period)
+    # pressures
+    pres = {s: c[f"fluid.mean_pressure_{s}"] for s in SECTIONS if f"fluid.mean_pressure_{s}" in c}
+    p_fm = pres["foramen_magnum"]
+    out["pressure"] = {s.replace("level_", ""): {
+        "min [Pa]": float(p.min()), "max [Pa]": float(p.max()), "amplitude [Pa]": float(np.ptp(p)),
+        "relative to FM min [Pa]": float((p - p_fm).min()),
+        "relative to FM max [Pa]": float((p - p_fm).max())} for s, p in pres.items()}
+    rel = [max(abs(v["relative to FM min [Pa]"]), abs(v["relative to FM max [Pa]"]))
+           for v in out["pressure"].values()]
+    out["max |pressure relative to FM| [Pa]"] = float(max(rel))
+    # cord
+    cord = {}
+    for lv in CORD_LEVELS:
+        key = f"poroelastic.displacement_{lv}"
+        if key not in data:
+            continue
+        full = data[key]
+        d = full[-n:]
+        v = np.diff(full[-n - 1:]) / dt if len(full) > n else np.diff(d, prepend=d[0]) / dt
+        cord[lv] = {"peak craniocaudal displacement from cycle start [mm]": float((d[0] - d).max() * 1e3),
+                    "peak-to-peak displacement [mm]": float(np.ptp(d) * 1e3),
+                    "mean displacement [mm]": float(d.mean() * 1e3),
+                    "peak-to-peak velocity [mm/s]": float(np.ptp(v) * 1e3)}
+    out["cord"] = cord
+    # SAS cross-section area
+    area = {}
+    for lv in T.SPINAL_LEVELS:
+        key = f"sections.sas_area_{lv}"
+        if key in c:
+            A = c[key]
+            area[lv] = {"max % change (seed's definition)": float(abs(A.max() - A[0]) / A[0] * 100),
+                        "peak-to-peak % change": float(np.ptp(A) / A[0] * 100),
+                        "dura radial peak-to-peak [um]": float(np.ptp(c[f"sections.dura_radial_{lv}"]) * 1e6)}
+    out["sas area"] = area
+    icp = c["poroelastic.icp"]
+    out["icp"] = {"max [Pa]": float(icp.max()), "min [Pa]": float(icp.min()), "mean [Pa]": float(icp.mean()),
+                  "envelope mean [Pa]": float(0.5 * (icp.max() + icp.min())),
+                  "amplitude [Pa]": float(np.ptp(icp))}
+    if "fluid.mean_pressure_absorption" in c:
+        out["valve threshold p_th [Pa]"] = float(c["fluid.mean_pressure_absorption"].max())
+    else:
+        out["valve threshold p_th [Pa]"] = math.nan
+    out["0D"] = compliance_0d(cfg["parameters"], cfg["geometry"]["dimensions"])
+    out["expectations"] = _physiological_expectations(out)
+    return out
+
+
+def _within(v, lo, hi):
+    return bool(lo <= v <= hi) if v == v else False
+
+
+def _physiological_expectations(r: dict) -> dict:
+    e = {}
+    if "C2" in r["cord"]:
+        c2 = r["cord"]["C2"]
+        e["cord peak displacement at C2 in 0.2-0.9 mm"] = _within(
+            c2["peak craniocaudal displacement from cycle start [mm]"], 0.2, 0.9)
+        e["cord p2p velocity at C2 in 3-12 mm/s"] = _within(c2["peak-to-peak velocity [mm/s]"], 3, 12)
+        p2p = [r["cord"][lv]["peak-to-peak displacement [mm]"] for lv in CORD_LEVELS if lv in r["cord"]]
+        e["cord displacement decreasing craniocaudally"] = bool(np.all(np.diff(p2p) <= 0))
+    ratio = r["stroke volume / blood stroke volume"]
+    e["stroke volume at FM and C2 >= 25 % of blood's"] = bool(
+        ratio.get("foramen_magnum", 0) >= 0.25 and ratio.get("C2", 0) >= 0.25)
+    sv = [r["stroke volume [mL]"][lv] for lv in ("T1", "T5", "T10", "L1", "L3") if lv in r["stroke volume [mL]"]]
+    e["stroke volume falling through thoracic and lumbar SAS"] = bool(np.all(np.diff(sv) <= 0))
+    pw = r["pulse wave"]
+    e["PWS within 1.19-9.19 m/s"] = _within(pw["pws [m/s]"], 1.19, 9.19)
+    e["monotonic peak times"] = pw["monotonic peak times"]
+    return e
+
+
+# --------------------------------------------------------------- injection
+def cycle_envelopes(t: np.ndarray, q: np.ndarray, n: int):
+    """(cycle mid-times, upper, lower, mean of the two) over whole cycles."""
+    m = len(q) // n
+    qq = q[: m * n].reshape(m, n)
+    tt = t[: m * n].reshape(m, n)
+    up, lo = qq.max(axis=1), qq.min(axis=1)
+    return tt.mean(axis=1), up, lo, 0.5 * (up + lo)
+
+
+def exponential_fit(t, y, t0):
+    """y = y_inf + A exp(-(t - t0)/tau): dict of the fit and its r^2."""
+    from scipy.optimize import curve_fit
+    t, y = np.asarray(t, float), np.asarray(y, float)
+
+    def f(x, y_inf, A, tau):
+        return y_inf + A * np.exp(-(x - t0) / tau)
+    p0 = (float(y[-1]), float(y[0] - y[-1]), max(float(t[-1] - t0) / 2, 1.0))
+    try:
+        (y_inf, A, tau), _ = curve_fit(f, t, y, p0=p0, maxfev=20000)
+    except RuntimeError as exc:
+        return {"error": str(exc)}
+    res = y - f(t, y_inf, A, tau)
+    tot = float(((y - y.mean()) ** 2).sum())
+    return {"y_inf [Pa]": float(y_inf), "amplitude [Pa]": float(A), "tau [s]": float(tau),
+            "r2": 1 - float((res ** 2).sum()) / tot if tot > 0 else math.nan, "t0 [s]": float(t0)}
+
+
+def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None) -> dict:
+    par, dt = cfg["parameters"], cfg["time"]["dt"]
+    t = data["time"]
+    icp = data["poroelastic.icp"]
+    tm, up, lo, mid = cycle_envelopes(t, icp, n)
+    base = float(start["icp_envelope_mean"]) if start else float(mid[0])
+    t_end = par["injection_start"] + par["injection_duration"]
+    k_end = int(np.argmin(np.abs((tm + 0.5 * cfg["time"]["cycle_period"]) - t_end)))
+    rise = float(mid[k_end] - base)
+    q_in = data.get("fluid.injection_rate_ml_per_s", np.zeros_like(t))
+    q_out = data.get("valve.absorption_rate_ml_per_s", np.zeros_like(t))
+    V_in, V_out = np.cumsum(q_in) * dt, np.cumsum(q_out) * dt
+    i_end = int(np.argmin(np.abs(t - t_end)))
+    fm = np.cumsum(data["fluid.flow_rate_foramen_magnum"] / ML) * dt
+    out = {"baseline ICP (envelope mean, last physiological cycle) [Pa]": base,
+           "injected volume [mL]": par["injection_volume"] / ML,
+           "end of injection [s]": t_end,
+           "ICP rise at the end of the injection [Pa]": rise,
+           "upper-envelope rise at the end of the injection [Pa]": float(up[k_end] - (start or {}).get("icp_max", up[0])),
+           "max envelope-mean ICP [Pa]": float(mid.max()),
+           "absorbed volume at the end of the injection [mL]": float(V_out[i_end]),
+           "absorbed volume at the end [mL]": float(V_out[-1]),
+           "peak absorption rate [mL/s]": float(q_out.max()),
+           "cumulative caudocranial FM flow at the end of the injection [mL]": float(fm[i_end]),
+           "cumulative caudocranial FM flow at the end [mL]": float(fm[-1]),
+           "simulated until [s]": float(t[-1])}
+    after = tm > t_end
+    if after.sum() >= 4:
+        out["recovery fit"] = exponential_fit(tm[after], mid[after], t_end)
+    beta = par["absorption_coefficient"]
+    if rise > 0:
+        C = (V_in[i_end] - V_out[i_end]) / rise           # [mL/Pa]
+        out["0D"] = {"compliance from the injection (V_inj - V_abs)/rise [mL/Pa]": float(C),
+                     "time constant C/beta [s]": float(C * ML / beta),
+                     "from the parameters": compliance_0d(par, cfg["geometry"]["dimensions"])}
+    out["seed ICP rise [Pa]"] = SEED["icp_rise_1ml"] if par["injection_volume"] < 3 * ML else SEED["icp_rise_5ml"]
+    out["rise / seed's"] = rise / out["seed ICP rise [Pa]"]
+    return out
+
+
+# ----------------------------------------------------------------- figures
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def figures_physiological(outdir: Path, data: dict, res: dict, cfg: dict, n: int) -> list[str]:
+    plt = _plt()
+    dt = cfg["time"]["dt"]
+    c = _cycle(data, n)
+    t = c["time"] - (c["time"][0] - dt)
+    files = []
+    # 1. blood inflow and FM flow
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    qb, qf = c["blood_inflow"] / ML, -c["fluid.flow_rate_foramen_magnum"] / ML
+    ax[0].plot(t, qb, label="net blood inflow")
+    ax[0].plot(t, qf, label="CSF craniocaudal flow, FM")
+    ax[0].set(xlabel="time in cycle [s]", ylabel="flow rate [mL/s]", title="(a) rates")
+    ax[1].plot(t, np.cumsum(qb) * dt, label="cumulative blood inflow")
+    ax[1].plot(t, np.cumsum(qf) * dt, label="cumulative craniocaudal CSF, FM")
+    ax[1].set(xlabel="time in cycle [s]", ylabel="volume [mL]", title="(b) cumulative")
+    for a in ax:
+        a.legend(fontsize=7)
+        a.grid(alpha=.3)
+    files.append(_save(fig, outdir / "flow_foramen_magnum.png"))
+    # 2. spinal flow: levels and space-time map with the PWS line
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    for lv in FLOW_LEVELS:
+        ax[0].plot(t, c[f"fluid.flow_rate_level_{lv}"] / ML, label=lv)
+    ax[0].set(xlabel="time in cycle [s]", ylabel="caudocranial flow [mL/s]", title="(a) flow at levels")
+    ax[0].legend(fontsize=7)
+    ax[0].grid(alpha=.3)
+    secs = [s for s in SECTIONS if f"fluid.flow_rate_{s}" in c]
+    Z = np.array([c[f"fluid.flow_rate_{s}"] / ML for s in secs])
+    depth = np.array([DEPTH[s] for s in secs])
+    m = ax[1].pcolormesh(t, depth * 1e3, Z, shading="gouraud", cmap="RdBu_r",
+                         vmin=-np.abs(Z).max(), vmax=np.abs(Z).max())
+    fig.colorbar(m, ax=ax[1], label="caudocranial flow [mL/s]")
+    pw = res["pulse wave"]
+    tp = np.array(pw["peak times [s]"]) % cfg["time"]["cycle_period"]
+    ax[1].plot(tp, np.array(pw["depths [m]"]) * 1e3, "w*", ms=9)
+    tl = np.linspace(min(pw["peak times [s]"]), max(pw["peak times [s]"]), 2)
+    ax[1].plot(tl % cfg["time"]["cycle_period"] if np.ptp(tl % 1) > 0 else tl,
+               (pw["pws [m/s]"] * tl + pw["intercept [m]"]) * 1e3, "k--",
+               label=f"PWS {pw['pws [m/s]']:.2f} m/s, r² {pw['r2']:.2f}")
+    ax[1].invert_yaxis()
+    ax[1].set(xlabel="time in cycle [s]", ylabel="depth below FM [mm]", title="(b) along the spinal SAS")
+    ax[1].legend(fontsize=7, loc="lower right")
+    files.append(_save(fig, outdir / "flow_spinal.png"))
+    # 3. pressures
+    fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
+    p_fm = c["fluid.mean_pressure_foramen_magnum"]
+    for lv in FLOW_LEVELS:
+        p = c[f"fluid.mean_pressure_level_{lv}"]
+        ax[0].plot(t, p, label=lv)
+        ax[1].plot(t, p - p_fm, label=lv)
+    ax[0].plot(t, p_fm, "k:", label="FM")
+    ax[0].set(xlabel="time in cycle [s]", ylabel="pressure [Pa]", title="(a) absolute")
+    ax[1].set(xlabel="time in cycle [s]", ylabel="p - p_FM [Pa]", title="(b) relative to FM")
+    for a in ax[:2]:
+        a.legend(fontsize=7)
+        a.grid(alpha=.3)
+    secs_p = [s for s in SECTIONS if f"fluid.mean_pressure_{s}" in c]
+    R = np.array([c[f"fluid.mean_pressure_{s}"] - p_fm for s in secs_p])
+    m = ax[2].pcolormesh(t, np.array([DEPTH[s] for s in secs_p]) * 1e3, R, shading="gouraud",
+                         cmap="RdBu_r", vmin=-np.abs(R).max(), vmax=np.abs(R).max())
+    fig.colorbar(m, ax=ax[2], label="p - p_FM [Pa]")
+    ax[2].invert_yaxis()
+    ax[2].set(xlabel="time in cycle [s]", ylabel="depth below FM [mm]", title="(c) along the SAS")
+    files.append(_save(fig, outdir / "pressure_spinal.png"))
+    # 4. cord
+    fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
+    lv_d = []
+    for lv in CORD_LEVELS:
+        key = f"poroelastic.displacement_{lv}"
+        if key not in data:
+            continue
+        full = data[key]
+        d = full[-n:]
+        v = np.diff(full[-n - 1:]) / dt
+        ax[0].plot(t, (d - d[0]) * 1e3, label=lv)
+        ax[1].plot(t, v * 1e3, label=lv)
+        lv_d.append(lv)
+    ax[0].set(xlabel="time in cycle [s]", ylabel="displacement from cycle start [mm]",
+              title="(a) cord caudocranial displacement")
+    ax[1].set(xlabel="time in cycle [s]", ylabel="velocity [mm/s]", title="(b) cord velocity")
+    for a in ax[:2]:
+        a.legend(fontsize=7)
+        a.grid(alpha=.3)
+    levels_all = [lv for lv in T.SPINAL_LEVELS if f"poroelastic.displacement_{lv}" in c]
+    D = np.array([(c[f"poroelastic.displacement_{lv}"] - c[f"poroelastic.displacement_{lv}"][0]) * 1e3
+                  for lv in levels_all])
+    m = ax[2].pcolormesh(t, np.array([T.LEVEL_DEPTH[lv] for lv in levels_all]) * 1e3, D,
+                         shading="gouraud", cmap="RdBu_r", vmin=-np.abs(D).max(), vmax=np.abs(D).max())
+    fig.colorbar(m, ax=ax[2], label="displacement [mm]")
+    ax[2].invert_yaxis()
+    ax[2].set(xlabel="time in cycle [s]", ylabel="depth below FM [mm]", title="(c) along the cord")
+    files.append(_save(fig, outdir / "cord_motion.png"))
+    # 5. stroke volume and area change along the SAS
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    sv = res["stroke volume [mL]"]
+    ax[0].plot([DEPTH["foramen_magnum" if k == "foramen_magnum" else f"level_{k}"] * 1e3 for k in sv],
+               list(sv.values()), "o-")
+    ax[0].set(xlabel="depth below FM [mm]", ylabel="stroke volume [mL]", title="(a) stroke volume")
+    ar = res["sas area"]
+    if ar:
+        ax[1].plot([T.LEVEL_DEPTH[lv] * 1e3 for lv in ar],
+                   [v["max % change (seed's definition)"] for v in ar.values()], "o-")
+    ax[1].set(xlabel="depth below FM [mm]", ylabel="max % change of SAS area", title="(b) area change")
+    for a in ax:
+        a.grid(alpha=.3)
+    files.append(_save(fig, outdir / "sas_stroke_volume_area.png"))
+    # 6. periodicity
+    ch = res.get("periodicity", {}).get("change per cycle", [])
+    if ch:
+        fig, a = plt.subplots(figsize=(6, 3.6))
+        for k in ch[0]:
+            if k != "cycle":
+                a.semilogy([r["cycle"] for r in ch], [r[k] for r in ch], "o-", label=k)
+        a.axhline(cfg["time"]["periodicity_tolerance"], color="k", ls=":")
+        a.set(xlabel="cycle", ylabel="change vs previous cycle", title="periodicity")
+        a.legend(fontsize=6)
+        a.grid(alpha=.3)
+        files.append(_save(fig, outdir / "periodicity.png"))
+    return files
+
+
+def figures_injection(outdir: Path, data: dict, res: dict, cfg: dict, n: int) -> list[str]:
+    plt = _plt()
+    dt = cfg["time"]["dt"]
+    t = data["time"]
+    fig, ax = plt.subplots(2, 2, figsize=(11, 7))
+    icp = data["poroelastic.icp"]
+    tm, up, lo, mid = cycle_envelopes(t, icp, n)
+    a = ax[0, 0]
+    a.fill_between(t, icp, alpha=0.0)
+    a.plot(t, icp, lw=0.3, color="C0", alpha=0.5)
+    a.plot(tm, up, "C1", lw=1, label="upper envelope")
+    a.plot(tm, lo, "C2", lw=1, label="lower envelope")
+    a.plot(tm, mid, "k", lw=1.5, label="envelope mean")
+    fit = res.get("recovery fit", {})
+    if "tau [s]" in fit:
+        tt = tm[tm > fit["t0 [s]"]]
+        a.plot(tt, fit["y_inf [Pa]"] + fit["amplitude [Pa]"] * np.exp(-(tt - fit["t0 [s]"]) / fit["tau [s]"]),
+               "r--", label=f"exp fit, tau {fit['tau [s]']:.0f} s")
+    a.set(xlabel="time [s]", ylabel="ICP [Pa]", title=f"(a) ICP; rise {res['ICP rise at the end of the injection [Pa]']:.1f} Pa")
+    a.legend(fontsize=7)
+    q_in = data.get("fluid.injection_rate_ml_per_s", np.zeros_like(t))
+    q_out = data.get("valve.absorption_rate_ml_per_s", np.zeros_like(t))
+    a = ax[0, 1]
+    a.plot(t, q_in * 60, "--", label="injection")
+    a.plot(t, q_out * 60, lw=0.5, label="absorption")
+    a.set(xlabel="time [s]", ylabel="rate [mL/min]", title="(b) rates")
+    a.legend(fontsize=7)
+    a = ax[1, 0]
+    a.plot(t, np.cumsum(q_in) * dt, "--", label="injected")
+    a.plot(t, np.cumsum(q_out) * dt, label="absorbed")
+    a.set(xlabel="time [s]", ylabel="volume [mL]", title="(c) cumulative volumes")
+    a.legend(fontsize=7)
+    a = ax[1, 1]
+    fm = np.cumsum(data["fluid.flow_rate_foramen_magnum"] / ML) * dt
+    a.plot(t, fm, lw=0.3)
+    a.plot(*cycle_envelopes(t, fm, n)[:2], "k", label="upper envelope")
+    a.set(xlabel="time [s]", ylabel="volume [mL]", title="(d) cumulative caudocranial flow, FM")
+    a.legend(fontsize=7)
+    for a in ax.ravel():
+        a.grid(alpha=.3)
+    return [_save(fig, outdir / "injection.png")]
+
+
+def _save(fig, path: Path) -> str:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+    return path.name
+
+
+# ------------------------------------------------------------------ report
+def _fmt(v, digits=3):
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, (int, float)):
+        return "nan" if v != v else f"{v:.{digits}g}"
+    return str(v)
+
+
+def _row(what, model, seed, rng, verdict=""):
+    return f"| {what} | {_fmt(model)} | {seed} | {rng} | {verdict} |"
+
+
+def _verdict(v, lo, hi):
+    return "within" if _within(v, lo, hi) else "**outside**"
+
+
+def report_physiological(res: dict) -> list[str]:
+    L = ["| quantity | this model | seed | range (source) | |", "|---|---|---|---|---|"]
+    pw = res["pulse wave"]
+    L.append(_row(f"PWS, peak craniocaudal flow fit over {', '.join(pw['levels'])} [m/s] (r² {pw['r2']:.3f})",
+                  pw["pws [m/s]"], SEED["pws"], "1.19-9.19 (in vivo)", _verdict(pw["pws [m/s]"], 1.19, 9.19)))
+    L.append(_row("monotonic peak times C2 -> L3", pw["monotonic peak times"], "yes", "", ""))
+    mk = res["0D"]
+    L.append(_row("Moens-Korteweg PWS of the dural tube (0D) [m/s]",
+                  f"{mk['Moens-Korteweg PWS cervical [m/s]']:.2f} cervical, "
+                  f"{mk['Moens-Korteweg PWS thoracic [m/s]']:.2f} thoracic", "", "DESIGN §6: 4.5-5.5", ""))
+    ratio = res["stroke volume / blood stroke volume"]
+    for k in ("foramen_magnum", "C2"):
+        if k in ratio:
+            L.append(_row(f"CSF stroke volume / blood stroke volume at {k}", ratio[k], "",
+                          ">= 0.25 (issue 9)", _verdict(ratio[k], 0.25, math.inf)))
+    L.append(_row("blood stroke volume [mL]", res["blood"]["stroke volume [mL]"], "", "", ""))
+    for lv, c in res["cord"].items():
+        seed_v = SEED["cord_p2p_velocity"].get(lv, "")
+        rng = "3-12 (issue); in vivo 5.8±2.0 C2/C3, 6.78±2.8 C5/C6" if lv in ("C2", "C3", "C5", "C6") else ""
+        v = c["peak-to-peak velocity [mm/s]"]
+        L.append(_row(f"cord peak-to-peak velocity {lv} [mm/s]", v, seed_v, rng,
+                      _verdict(v, 3, 12) if lv == "C2" else ""))
+    for lv, c in res["cord"].items():
+        v = c["peak craniocaudal displacement from cycle start [mm]"]
+        L.append(_row(f"cord peak craniocaudal displacement {lv} [mm] (p2p {c['peak-to-peak displacement [mm]']:.3g})",
+                      v, "≈0.45 (cervical)" if lv == "C2" else "", "0.2-0.9 at C2 (issue)" if lv == "C2" else "",
+                      _verdict(v, 0.2, 0.9) if lv == "C2" else ""))
+    for lv, a in res["sas area"].items():
+        v = a["max % change (seed's definition)"]
+        seed = "≈1" if lv in ("C2", "C3", "C5", "C6", "L1", "L3") else "0.5-1"
+        L.append(_row(f"max % change of SAS area {lv}", v, seed, "0.5-1 (DESIGN §6)", _verdict(v, 0.5, 1.0)))
+    v = res["max |pressure relative to FM| [Pa]"]
+    L.append(_row("max |p - p_FM| along the spinal SAS [Pa]", v, "≈150", "", _verdict(v, 0, 150 * 1.25)))
+    amp = [res["pressure"][k]["amplitude [Pa]"] for k in res["pressure"]]
+    L.append(_row("pressure amplitude FM -> L3 [Pa]", " / ".join(f"{a:.0f}" for a in amp),
+                  "growing craniocaudally", "", "growing" if amp[-1] > amp[0] else "**not growing**"))
+    L.append(_row("ICP amplitude (max - min) [Pa]", res["icp"]["amplitude [Pa]"], "", "", ""))
+    L.append(_row("valve threshold p_th (max mean absorption-region pressure) [Pa]",
+                  res["valve threshold p_th [Pa]"], "", "", ""))
+    return L
+
+
+def report_injection(res: dict, others: dict) -> list[str]:
+    L = ["| quantity | this model | seed | range (source) | |", "|---|---|---|---|---|"]
+    rise = res["ICP rise at the end of the injection [Pa]"]
+    seed = res["seed ICP rise [Pa]"]
+    L.append(_row(f"ICP rise at the end of the {res['injected volume [mL]']:g} mL injection [Pa]", rise, seed,
+                  f"{0.75 * seed:.0f}-{1.25 * seed:.0f} (±25 %, issue)", _verdict(rise, 0.75 * seed, 1.25 * seed)))
+    for name, other in others.items():
+        r_o = other.get("ICP rise at the end of the injection [Pa]")
+        v_o = other.get("injected volume [mL]")
+        if r_o and v_o and v_o != res["injected volume [mL]"]:
+            big, small = (rise, r_o) if res["injected volume [mL]"] > v_o else (r_o, rise)
+            L.append(_row(f"ratio of rises (5 mL / 1 mL; with {name})", big / small, SEED["ratio"],
+                          "4.5-5.0 (issue)", _verdict(big / small, 4.5, 5.0)))
+    fit = res.get("recovery fit", {})
+    if "tau [s]" in fit:
+        L.append(_row("recovery: exponential time constant [s] (fit r²)",
+                      f"{fit['tau [s]']:.0f} ({fit['r2']:.3f})", "near-exponential", "", ""))
+    if "0D" in res:
+        z = res["0D"]
+        L.append(_row("craniospinal compliance (V_inj - V_abs)/rise [mL/Pa]",
+                      z["compliance from the injection (V_inj - V_abs)/rise [mL/Pa]"], "", "", ""))
+        L.append(_row("0D time constant C/beta [s]", z["time constant C/beta [s]"], "", "", ""))
+        p = z["from the parameters"]
+        L.append(_row("0D compliance from the parameters (c V^p + dural tube) [mL/Pa]",
+                      f"{p['total C [mL/Pa]']:.3g} ({p['brain storage c V^p [mL/Pa]']:.3g} + "
+                      f"{p['dural tube [mL/Pa]']:.3g})", "", "", ""))
+        L.append(_row("0D time constant from the parameters [s]", p["time constant C/beta [s]"], "", "", ""))
+    L.append(_row("absorbed volume at the end of the injection / of the run [mL]",
+                  f"{res['absorbed volume at the end of the injection [mL]']:.3g} / "
+                  f"{res['absorbed volume at the end [mL]']:.3g}", "", "", ""))
+    L.append(_row("cumulative caudocranial FM flow, end of injection / of the run [mL]",
+                  f"{res['cumulative caudocranial FM flow at the end of the injection [mL]']:.3g} / "
+                  f"{res['cumulative caudocranial FM flow at the end [mL]']:.3g}", "net caudocranial", "", ""))
+    L.append(_row("CSF outflow resistance 1/beta [mmHg/(mL/min)]", 1 / 1.5e-11 / 133.322 * 1e-6 / 60,
+                  "8.3", "healthy < 10-13", ""))
+    return L
+
+
+EXPLANATIONS = """
+## How to read the deviations
+
+The geometry is an idealised straight axisymmetric CNS, not the seed's
+patient-specific one, and the modelling choices this run made in place of
+anatomy the straight canal lacks are listed under *modelling choices* above
+(docs/model.md explains each, with the seed's literal formulation one option
+away). The expectations that hold or fail are listed with their numbers;
+docs/model.md discusses the causes of each failure measured so far. In short:
+
+* cord motion depends on the axial restraint (Σ^b, Σ^s supports): the seed's
+  normal-only supports leave a straight column free to slide;
+* flow amplitudes at the FM depend on the trabecular resistance in the
+  cranial outflow path (basal cisterns open or trabecular) and on the brain's
+  storage c V^p, which competes with the spinal compliance for the blood volume;
+* the PWS follows the dural tube's compliance (Moens-Korteweg line above);
+* the ICP rise follows the craniospinal compliance (0D line), i.e. c V^p plus
+  the dural tube; the recovery time constant is that compliance over beta.
+"""
+
+
+def _sibling_injections(outdir: Path) -> dict:
+    out = {}
+    for p in sorted(Path(outdir).parent.glob("*/summary.json")):
+        if p.parent == Path(outdir):
+            continue
+        try:
+            s = json.loads(p.read_text())
+        except (OSError, ValueError):
+            continue
+        if s.get("protocol") == "injection" and isinstance(s.get("results"), dict):
+            out[p.parent.name] = s["results"]
+    return out
+
+
+def write_report(outdir: Path, cfg: dict, info: dict, results: dict | None, data: dict | None, n: int):
+    """summary.json (info + results), figures and report.md."""
+    outdir = Path(outdir)
+    figures = []
+    if results is not None and data:
+        try:
+            fig = figures_physiological if info["protocol"] == "physiological" else figures_injection
+            figures = fig(outdir, data, results, cfg, n)
+        except Exception as exc:  # noqa: BLE001 (numbers are written without the figures)
+            info["figure error"] = f"{type(exc).__name__}: {exc}"
+    info["figures"] = figures
+    summary = {**info, "results": results}
+    (outdir / "summary.json").write_text(json.dumps(summary, indent=2, default=_json))
+    L = [f"# {info['scene']}: {info['protocol']} run", "",
+         f"Status: {info['status']}; {info['steps done']} steps of {cfg['time']['dt']} s, "
+         f"solver {info['solver']}, {info['mesh']['processes']} process(es); mesh {info['mesh']['cells']} cells, "
+         f"dofs {info['mesh']['dofs']}.", "",
+         f"Wall time: build {info['build [s]']:.1f} s, time loop {info['time loop [s]']:.1f} s "
+         f"({info['per step [ms]']['all']:.1f} ms per step: solve {info['per step [ms]']['solve']:.1f}, "
+         f"quantities {info['per step [ms]']['quantities']:.1f}, output {info['per step [ms]']['output']:.1f}); "
+         f"iterations per step {info['mean iterations per step']:.2f} (max {info['max iterations per step']}).", "",
+         "Modelling choices: " + ", ".join(f"{k} = {v}" for k, v in info["modelling choices"].items())
+         + " (docs/model.md).", ""]
+    if results is None:
+        L.append("No results: " + info.get("analysis error", "the run stopped before a whole cycle."))
+    elif info["protocol"] == "physiological":
+        per = results["periodicity"]
+        last = per["change per cycle"][-1] if per["change per cycle"] else {}
+        L += [f"Periodicity: {per['cycles']} cycles, periodic within {per['tolerance']:g}: "
+              f"{_fmt(per['periodic'])}; last change "
+              + ", ".join(f"{k} {v:.2e}" for k, v in last.items() if k != "cycle") + ".",
+              f"Analysed cycle: {results['analysed cycle'][0]:g}-{results['analysed cycle'][1]:g} s.", ""]
+        L += report_physiological(results)
+        L += ["", "Expectations (issue 9): " + "; ".join(f"{k}: {_fmt(v)}" for k, v in results["expectations"].items()) + "."]
+    else:
+        L.append(f"Started from {info['initial state']['file']} (t = 0 here = t = "
+                 f"{info['initial state'].get('time', math.nan):g} s of the physiological run, "
+                 f"periodic: {_fmt(bool(info['initial state'].get('periodic')))}); "
+                 f"valve threshold p_th = {info['valve threshold p_th [Pa]']:.2f} Pa.")
+        L.append("")
+        L += report_injection(results, _sibling_injections(outdir))
+    L += ["", "Figures: " + ", ".join(figures), EXPLANATIONS]
+    (outdir / "report.md").write_text("\n".join(L) + "\n")
+
+
+def _json(v):
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    if isinstance(v, np.bool_):
+        return bool(v)
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return str(v)
