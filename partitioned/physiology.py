@@ -41,13 +41,14 @@ ML = 1e-6
 
 # ------------------------------------------------------------- raw series
 class SeriesWriter:
-    """``series.h5``: one extendable dataset per quantity, appended every
-    step, written and flushed every ``flush_every`` rows (rank 0)."""
+    """``series.h5``: one dataset per quantity, rewritten whole every
+    ``flush_every`` rows into a temporary file that then replaces it (rank 0),
+    so the file on disk is always complete and readable while the run goes
+    (a file kept open and extended was found unreadable after one run)."""
 
     def __init__(self, path: Path, comm=MPI.COMM_WORLD, flush_every: int = 80):
         self.path, self.comm, self.flush_every = Path(path), comm, flush_every
-        self._rows: list[dict] = []
-        self._file = None
+        self._pending = 0
         self.columns: list[str] | None = None
         self.data: dict[str, list] = {}
 
@@ -59,35 +60,39 @@ class SeriesWriter:
             self.data = {k: [] for k in self.columns}
         for k in self.columns:
             self.data[k].append(float(row.get(k, math.nan)))
-        self._rows.append(row)
-        if len(self._rows) >= self.flush_every:
+        self._pending += 1
+        if self._pending >= self.flush_every:
             self.flush()
 
     def flush(self):
-        if self.comm.rank != 0 or not self._rows:
+        if self.comm.rank != 0 or not self._pending:
             return
+        import os
         import h5py
-        if self._file is None:
-            self._file = h5py.File(self.path, "w")
+        tmp = self.path.with_suffix(".h5.tmp")
+        with h5py.File(tmp, "w") as f:
             for k in self.columns:
-                self._file.create_dataset(k, shape=(0,), maxshape=(None,), dtype="f8",
-                                          chunks=(4096,))
-        n = len(self._rows)
-        for k in self.columns:
-            ds = self._file[k]
-            ds.resize((ds.shape[0] + n,))
-            ds[-n:] = self.data[k][-n:]
-        self._file.flush()
-        self._rows = []
+                f.create_dataset(k, data=np.asarray(self.data[k]))
+        os.replace(tmp, self.path)
+        self._pending = 0
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {k: np.asarray(v) for k, v in self.data.items()}
 
     def close(self):
         self.flush()
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+
+
+def read_series(outdir: Path) -> dict[str, np.ndarray]:
+    """A run's series: ``series.h5``, or ``quantities.csv`` (the same rows) if
+    the former is missing or unreadable."""
+    import h5py
+    from partitioned.outputs import read_quantities
+    try:
+        with h5py.File(Path(outdir) / "series.h5", "r") as f:
+            return {k: np.asarray(f[k]) for k in f}
+    except OSError:
+        return read_quantities(Path(outdir) / "quantities.csv")
 
 
 # ------------------------------------------------- level cross-sections
@@ -290,13 +295,20 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
         times = [(k + 1) * dt for k in range(pro["max_cycles"] * n_cycle)]
     else:
         times = steps_of(cfg)
-    series = SeriesWriter(outdir / "series.h5", comm, flush_every=n_cycle)
+    # the whole series is rewritten per flush: every cycle, at most ~100 times a run
+    series = SeriesWriter(outdir / "series.h5", comm,
+                          flush_every=n_cycle * max(1, len(times) // (100 * n_cycle)))
     recorder = QuantityRecorder(outdir, comm)
     bar = _progress(len(times), progress and comm.rank == 0)
     clock = {"solve": 0.0, "quantities": 0.0, "output": 0.0}
     iterations, changes, status = [], [], "completed"
     monitored = list(pro["monitored"])
     t_loop = _time.perf_counter()
+    import signal
+
+    def _stop(signum, frame):   # timeout/kill -TERM: leave through finally (report of what ran)
+        raise SystemExit(128 + signum)
+    previous_handler = signal.signal(signal.SIGTERM, _stop)
     try:
         for k, t in enumerate(times):
             c0 = _time.perf_counter()
@@ -328,10 +340,11 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
                 bar.set_postfix(cycle=cycle, change=f"{worst:.2e}")
                 if cycle >= pro["min_cycles"] and worst < tcfg["periodicity_tolerance"]:
                     break
-    except Exception as exc:
-        status = f"failed at step {len(iterations)}: {type(exc).__name__}: {exc}"
+    except BaseException as exc:
+        status = f"stopped at step {len(iterations)}: {type(exc).__name__}: {exc}"
         raise
     finally:
+        signal.signal(signal.SIGTERM, previous_handler)
         bar.close()
         series.close()
         recorder.close()
@@ -373,3 +386,22 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
     if comm.rank == 0:
         print(f"done: {len(iterations)} steps; {outdir}/report.md, summary.json, series.h5, *.png")
     return 0
+
+
+def rewrite_report(cfg: dict) -> dict:
+    """Re-analyse a finished (or stopped) run from its ``series.h5`` and
+    ``summary.json``: new figures, summary.json and report.md, no solve."""
+    import json
+    from partitioned.physiology_report import analyse_injection, analyse_physiological, write_report
+    outdir = Path(cfg["output"]["directory"])
+    info = json.loads((outdir / "summary.json").read_text())
+    old = info.pop("results", None) or {}
+    data = read_series(outdir)
+    n = int(round(cfg["time"]["cycle_period"] / cfg["time"]["dt"]))
+    if info["protocol"] == "physiological":
+        results = analyse_physiological(data, cfg, n)
+        results["periodicity"] = old.get("periodicity", {})
+    else:
+        results = analyse_injection(data, cfg, n, info.get("initial state"))
+    write_report(outdir, cfg, info, results, data, n)
+    return results

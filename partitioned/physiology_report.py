@@ -128,6 +128,10 @@ def analyse_physiological(data: dict, cfg: dict, n: int) -> dict:
                                  _peak_time(t, q_fm) - float(t[int(np.argmax(qb))])}
     spinal = {s: q for s, q in flows.items() if s != "foramen_magnum"}
     out["pulse wave"] = pulse_wave_speed(t, spinal, period)
+    # L3 lies below the conus, 100 mm above the closed caudal end: the flow
+    # there is small and near a node of the reflected wave; the fit without it
+    cord_levels = {s: q for s, q in spinal.items() if s != "level_L3"}
+    out["pulse wave C2-L1"] = pulse_wave_speed(t, cord_levels, period)
     # pressures
     pres = {s: c[f"fluid.mean_pressure_{s}"] for s in SECTIONS if f"fluid.mean_pressure_{s}" in c}
     p_fm = pres["foramen_magnum"]
@@ -470,6 +474,9 @@ def report_physiological(res: dict) -> list[str]:
     L.append(_row(f"PWS, peak craniocaudal flow fit over {', '.join(pw['levels'])} [m/s] (r² {pw['r2']:.3f})",
                   pw["pws [m/s]"], SEED["pws"], "1.19-9.19 (in vivo)", _verdict(pw["pws [m/s]"], 1.19, 9.19)))
     L.append(_row("monotonic peak times C2 -> L3", pw["monotonic peak times"], "yes", "", ""))
+    pc = res["pulse wave C2-L1"]
+    L.append(_row(f"PWS without L3 (C2-L1) [m/s] (r² {pc['r2']:.3f}; monotonic: {_fmt(pc['monotonic peak times'])})",
+                  pc["pws [m/s]"], SEED["pws"], "1.19-9.19 (in vivo)", _verdict(pc["pws [m/s]"], 1.19, 9.19)))
     mk = res["0D"]
     L.append(_row("Moens-Korteweg PWS of the dural tube (0D) [m/s]",
                   f"{mk['Moens-Korteweg PWS cervical [m/s]']:.2f} cervical, "

@@ -1,0 +1,166 @@
+"""Tests of the seed-study pieces: the Winkler direction switch, the basal
+cisterns (a tagged region without Brinkman drag), the protocol's numerics
+(periodicity measure, pulse-wave fit, recovery fit) and the protocol config
+checks. The long runs themselves are benchmarks (docs/model.md)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from partitioned import parameters as P
+from partitioned import tags as T
+from partitioned.config import ConfigError, load_config
+from partitioned.physiology import cycle_change
+from partitioned.physiology_report import exponential_fit, pulse_wave_speed
+
+
+# ------------------------------------------------------------ numerics
+def test_cycle_change_is_drift_over_oscillation():
+    n = 80
+    phase = (np.arange(3 * n) % n) / n
+    cycle = np.arange(3 * n) // n
+    q = np.sin(2 * np.pi * phase) + 0.03 * cycle      # amplitude 1 (ptp 2), drift 0.03 per cycle
+    ch = cycle_change({"q": q, "short": q[:n]}, ["q", "short"], n)
+    # sin sampled at 80 points hits +-1 exactly: change = 0.03 / 2 to round-off
+    assert ch["q"] == pytest.approx(0.015, rel=1e-12)
+    assert math.isnan(ch["short"])                     # one cycle: no change defined
+
+
+def test_pulse_wave_speed_of_a_travelling_wave():
+    dt, c, T_ = 0.0125, 5.0, 1.0
+    t = dt * np.arange(1, 81)
+    flows = {f"level_{lv}": np.cos(2 * np.pi * (t - 0.3 - T.LEVEL_DEPTH[lv] / c) / T_)
+             for lv in T.SPINAL_LEVELS}                # minimum (craniocaudal peak) at 0.8 + z/c
+    pw = pulse_wave_speed(t, flows, T_)
+    # parabolic refinement of a sampled cosine: peak-time error ~ (omega dt)^2 dt/8 ~ 1e-5 s
+    # against 0.1 s of travel time C2 -> L3: 1e-3 is ample
+    assert pw["pws [m/s]"] == pytest.approx(c, rel=1e-3)
+    assert pw["r2"] > 0.9999 and pw["monotonic peak times"]
+    # L3 peaks after the cycle end (0.8 + 0.1 > 1 - ... not here); shifted waves unwrap
+    shifted = {k: np.roll(v, 30) for k, v in flows.items()}
+    assert pulse_wave_speed(t, shifted, T_)["pws [m/s]"] == pytest.approx(c, rel=1e-3)
+
+
+def test_exponential_recovery_fit():
+    t = np.arange(60.5, 300, 1.0)
+    y = 600.0 + 150.0 * np.exp(-(t - 60.0) / 200.0)
+    fit = exponential_fit(t, y, 60.0)
+    # noise-free data of the model itself: the least squares recovers it to solver tolerance
+    assert fit["tau [s]"] == pytest.approx(200.0, rel=1e-6)
+    assert fit["amplitude [Pa]"] == pytest.approx(150.0, rel=1e-6)
+
+
+# ------------------------------------------------------------ config
+def test_injection_protocol_needs_its_checkpoint(tmp_path):
+    with pytest.raises(ConfigError, match="protocol.initial_state.*no such file"):
+        load_config("configs/cns_injection_1ml.toml",
+                    [f"protocol.initial_state={str(tmp_path / 'none.h5')!r}"])
+    with pytest.raises(ConfigError, match="needs protocol.initial_state"):
+        load_config("configs/cns_injection_1ml.toml", ["protocol.initial_state=''"])
+    with pytest.raises(ConfigError, match="winkler_brain_stem.*'axial'"):
+        load_config("configs/cns_physiological.toml", ["physics.winkler_brain_stem=axial"])
+    cfg = load_config("configs/cns_physiological.toml")
+    assert cfg["protocol"]["checkpoint"] == "results/cns_physiological/periodic_state.h5"
+    assert (cfg["physics"]["winkler_brain_stem"], cfg["physics"]["winkler_spinal"]) == ("full", "normal")
+
+
+# ------------------------------------------------------- FEM: supports
+@pytest.mark.fem
+def test_winkler_direction_switch_adds_the_axial_spring(tmp_path):
+    """full - normal on Sigma^s = k^s (I - n x n): for the uniform axial field
+    e_z it is k^s int_{Sigma^s} r ds = k^s r_c (L - gap) (lateral cylinder,
+    n = e_r); for the radial field e_r it vanishes."""
+    import dolfinx.fem
+    from partitioned.geometry import build_mesh, extract_submesh
+    from subsolvers.poroelastic import PoroelasticSolver
+    dims = {"length": 0.04, "cord_gap": 0.005, "h": 0.002}
+    bundle = build_mesh("spinal_canal", "axisymmetric", dims, cache_dir=str(tmp_path))
+    sub = extract_submesh(bundle, ["porous"])
+    k = P.DEFAULTS["spinal_microstructure_stiffness"]
+    solvers = {d: PoroelasticSolver(sub, "axisymmetric", P.DEFAULTS, 0.0125,
+                                    terms={"winkler_direction": {"sigma_spinal": d}, "blood_inflow": False})
+               for d in ("normal", "full")}
+    assert solvers["normal"].winkler_direction["sigma_spinal"] == "normal"
+    D = solvers["full"].A.copy()
+    D.axpy(-1.0, solvers["normal"].A)
+    s = solvers["full"]
+
+    keep = []   # the PETSc Vecs below view these Functions' arrays
+
+    def field(vec):
+        f = dolfinx.fem.Function(s.W)
+        keep.append(f)
+        g = dolfinx.fem.Function(s.V_d)
+        g.interpolate(lambda x: np.vstack([np.full(x.shape[1], vec[0]), np.full(x.shape[1], vec[1])]))
+        f.x.array[s.map_d] = g.x.array
+        from partitioned import compat
+        return compat.petsc_vec(f)
+
+    ez, er = field((0.0, 1.0)), field((1.0, 0.0))
+    expected = k * 0.005 * (0.04 - 0.005)          # k^s r_c (L - gap), per radian
+    # P2 quadrature of r on straight facets is exact: round-off only
+    y = D.createVecLeft()
+    D.mult(ez, y)
+    assert y.dot(ez) == pytest.approx(expected, rel=1e-10)
+    D.mult(er, y)
+    assert abs(y.dot(er)) < 1e-10 * expected
+
+
+# ------------------------------------------------------ FEM: cisterns
+@pytest.fixture(scope="module")
+def cns_coarse(tmp_path_factory):
+    from partitioned.geometry import build_mesh
+    return build_mesh("cns", "axisymmetric", refinement=-1,
+                      cache_dir=str(tmp_path_factory.mktemp("cns")))
+
+
+@pytest.mark.fem
+def test_cistern_region_volume_is_the_profile_volume(cns_coarse):
+    """The cisterns are bounded by straight lines (stem, funnel, the FM and the
+    cut at cistern_height): the mesh volume equals pi int (r_f^2 - r_s^2) dz."""
+    from partitioned.geometry import mesh_report
+    from partitioned.geometry.generators import CNSProfile
+    prof = CNSProfile(cns_coarse.dimensions)
+    z = np.linspace(prof.z_fm, prof.z_cis, 3)           # Simpson: exact for the quadratic integrand
+    f = np.array([prof.funnel_radius(zz) ** 2 - float(prof.stem_radius(np.array(zz))) ** 2 for zz in z])
+    V = math.pi * (z[2] - z[0]) / 6 * (f[0] + 4 * f[1] + f[2])
+    got = mesh_report(cns_coarse)["regions"]["cisterns"]["volume"]
+    # straight-sided cells represent the region exactly; gmsh's OCC tolerance (1e-7 m
+    # on 0.02 m lengths) bounds the rest
+    assert got == pytest.approx(V, rel=1e-5)
+    assert 15e-6 < V < 40e-6                            # basal cisterns: tens of mL
+
+
+@pytest.mark.fem
+def test_cisterns_carry_no_brinkman_term(cns_coarse):
+    """The Brinkman (trabecular) matrix differs between 'cranial_sas' and
+    'cranial_sas + cisterns' only in rows of cistern-cell velocity dofs, and
+    does differ there (the seed's literal option stays one switch away)."""
+    import dolfinx.fem
+    from petsc4py import PETSc
+    from partitioned.geometry import extract_submesh
+    from subsolvers.fluid import FluidSolver
+    sub = extract_submesh(cns_coarse, ["fluid"])
+    A = {}
+    for name, regions in (("open", ("cranial_sas",)), ("seed", ("cranial_sas", "cisterns"))):
+        fl = FluidSolver(sub, "axisymmetric", P.DEFAULTS, 0.0125,
+                         terms={"trabecular_regions": regions, "dura": False})
+        A[name] = fl.A
+    D = A["seed"].copy()
+    D.axpy(-1.0, A["open"])
+    ct = sub.cell_tags
+    tdim = sub.mesh.topology.dim
+    cells = ct.indices[ct.values == T.CELL["cisterns"]]
+    allowed = set(np.asarray(dolfinx.fem.locate_dofs_topological(fl.W.sub(0), tdim, cells)).tolist())
+    r0, r1 = D.getOwnershipRange()
+    # a differently grouped form sums the same cell integrals in another order:
+    # round-off (1e-16 relative) elsewhere; the drag mu/kappa^t ~ 1e7 x the
+    # viscous scale in the cisterns
+    tol = 1e-10 * A["open"].norm(PETSc.NormType.INFINITY)
+    rows = [i for i in range(r1 - r0) if np.abs(D.getRow(r0 + i)[1]).max(initial=0.0) > tol]
+    assert rows, "the seed's option must add drag in the cisterns"
+    assert set(rows) <= allowed
+    assert MPI.COMM_WORLD.allreduce(len(rows)) > 0
