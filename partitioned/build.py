@@ -70,9 +70,11 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
         subs["dura"] = DuraSolver(sub, mode, params, dt, held=held, petsc_options=petsc)
     valve = None
     if phys["absorption_valve"]:
-        threshold = params["absorption_threshold"]  # absolute [Pa]; nan: measured
+        # absolute [Pa], the scale of the fluid's absorption_pressure output (it adds
+        # p_0); nan: measured
+        threshold = params["absorption_threshold"]
         valve = AbsorptionValve(params["absorption_coefficient"],
-                                None if math.isnan(threshold) else threshold - params["rest_pressure"],
+                                None if math.isnan(threshold) else threshold,
                                 measure_until=params["injection_start"],
                                 period=cfg["time"]["cycle_period"])
     return CoupledProblem(subs, valve)

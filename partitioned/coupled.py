@@ -69,7 +69,7 @@ class AbsorptionValve:
     """The one-way absorption valve Q = max(beta (p_mean - p_th), 0) [m^3/s].
 
     ``p_mean`` is the fluid's ``absorption_pressure`` output and the
-    threshold ``p_th`` the opening pressure on the same (deviation) scale
+    threshold ``p_th`` the opening pressure on the same (absolute) scale
     [Pa]; ``beta`` [m^3/(s Pa)] the absorption coefficient. With
     ``threshold=None`` the seed's rule applies: p_th is the maximum of
     p_mean over the last physiological cycle, ``[measure_until - period,

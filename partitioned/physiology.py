@@ -277,11 +277,11 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
     start = None
     if kind == "injection":
         start = load_state(Path(pro["initial_state"]), problem, comm)
-        p0 = cfg["parameters"]["rest_pressure"]
         threshold = cfg["parameters"]["absorption_threshold"]
         if math.isnan(threshold):
             threshold = float(start["absorption_threshold"])
-        problem.valve.threshold, problem.valve.measuring = threshold - p0, False
+        # absolute, as the fluid's absorption_pressure output the valve compares it with
+        problem.valve.threshold, problem.valve.measuring = threshold, False
         info["initial state"] = {"file": pro["initial_state"], **{k: start[k] for k in start}}
         info["valve threshold p_th [Pa]"] = threshold
     solver = make_solver(cfg, problem, outdir)

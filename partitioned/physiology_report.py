@@ -98,9 +98,18 @@ def compliance_0d(params: dict, profile_dims: dict | None = None) -> dict:
     V_p = 4.0 / 3.0 * math.pi * d["brain_r"] ** 2 * d["brain_z"]
     C_brain = params["storage_coefficient"] * V_p
     C_spine = dAdp * L
+    # the brain pushes CSF out only by moving its surface against the Sigma^c
+    # springs: a compliance A_c / k^c in series with the spine's
+    e = math.sqrt(1 - (d["brain_z"] / d["brain_r"]) ** 2)
+    A_c = 2 * math.pi * d["brain_r"] ** 2 * (1 + (1 - e ** 2) / e * math.atanh(e))
+    C_w = A_c / params["trabecular_stiffness"]
+    C_out = 1 / (1 / C_w + 1 / C_spine)
     out = {"brain storage c V^p [mL/Pa]": C_brain / ML, "dural tube [mL/Pa]": C_spine / ML,
            "total C [mL/Pa]": (C_brain + C_spine) / ML,
-           "time constant C/beta [s]": (C_brain + C_spine) / params["absorption_coefficient"]}
+           "time constant C/beta [s]": (C_brain + C_spine) / params["absorption_coefficient"],
+           "brain surface on Sigma^c springs A_c/k^c [mL/Pa]": C_w / ML,
+           "quasi-static share of the blood volume leaving through the FM":
+               C_out / (C_out + C_brain)}
     for name, rc in (("cervical", d["cord_radius_cervical"]), ("thoracic", d["cord_radius_thoracic"])):
         A = math.pi * (a ** 2 - rc ** 2)
         out[f"Moens-Korteweg PWS {name} [m/s]"] = math.sqrt(A / (params["fluid_density"] * dAdp))
@@ -481,6 +490,8 @@ def report_physiological(res: dict) -> list[str]:
     L.append(_row("Moens-Korteweg PWS of the dural tube (0D) [m/s]",
                   f"{mk['Moens-Korteweg PWS cervical [m/s]']:.2f} cervical, "
                   f"{mk['Moens-Korteweg PWS thoracic [m/s]']:.2f} thoracic", "", "DESIGN §6: 4.5-5.5", ""))
+    L.append(_row("0D: quasi-static share of the blood volume leaving the cranium (springs + spine vs storage)",
+                  mk["quasi-static share of the blood volume leaving through the FM"], "", "", ""))
     ratio = res["stroke volume / blood stroke volume"]
     for k in ("foramen_magnum", "C2"):
         if k in ratio:

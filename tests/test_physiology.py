@@ -164,3 +164,33 @@ def test_cisterns_carry_no_brinkman_term(cns_coarse):
     assert rows, "the seed's option must add drag in the cisterns"
     assert set(rows) <= allowed
     assert MPI.COMM_WORLD.allreduce(len(rows)) > 0
+
+
+# ------------------------------------------------------ FEM: the valve
+@pytest.mark.fem
+def test_valve_threshold_is_absolute():
+    """Q = max(beta (p_abs - p_th), 0) with the mean absorption-region pressure
+    and p_th both absolute [Pa] (a threshold taken as a deviation from p_0 opened
+    the valve ~600 Pa too early). From rest the region sits near p_0 = 600 Pa."""
+    from partitioned.build import build_problem
+    from partitioned.compare import InitialState
+    from partitioned.coupled import MonolithicSolver
+    from partitioned.scene import Scene
+    cfg = load_config("configs/cns_injection_1ml.toml", [
+        "protocol.kind=none", "geometry.refinement=-1", "parameters.absorption_threshold=550.0",
+        "time.end_time=0.0125"])
+    problem = build_problem(cfg, Scene.from_config(cfg))
+    initial = InitialState(problem)
+    beta = cfg["parameters"]["absorption_coefficient"]
+    for p_th in (550.0, 650.0):   # the first as the config builds it
+        initial.restore()
+        if p_th != 550.0:
+            problem.valve.threshold = p_th
+        MonolithicSolver(problem).step(0, 0.0125)
+        q = problem.quantities(0.0125)
+        p_abs = q["fluid.mean_pressure_absorption"]
+        assert abs(p_abs - 600.0) < 40.0, p_abs          # one step of injection from rest
+        expected = max(beta * (p_abs - p_th), 0.0) * 1e6
+        # the valve's rate is evaluated from the same solution: round-off only
+        assert q["valve.absorption_rate_ml_per_s"] == pytest.approx(expected, rel=1e-9, abs=1e-15)
+        assert (expected > 0) == (p_th < 600.0)
