@@ -378,7 +378,8 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
                      "absorption_threshold": results["valve threshold p_th [Pa]"],
                      "icp_max": results["icp"]["max [Pa]"], "icp_min": results["icp"]["min [Pa]"],
                      "icp_mean": results["icp"]["mean [Pa]"],
-                     "icp_envelope_mean": results["icp"]["envelope mean [Pa]"]}
+                     "icp_envelope_mean": results["icp"]["envelope mean [Pa]"],
+                     "fm_pressure_envelope_mean": results["fm pressure envelope mean [Pa]"]}
             save_state(Path(pro["checkpoint"]), problem, attrs, comm)
             info["checkpoint"] = pro["checkpoint"]
         if comm.rank == 0:
@@ -402,6 +403,12 @@ def rewrite_report(cfg: dict) -> dict:
         results = analyse_physiological(data, cfg, n)
         results["periodicity"] = old.get("periodicity", {})
     else:
-        results = analyse_injection(data, cfg, n, info.get("initial state"))
+        start = dict(info.get("initial state") or {})
+        ckpt = Path(start.get("file", cfg["protocol"]["initial_state"]))
+        if ckpt.is_file():   # its attrs as they are now (a newer run may have added some)
+            import h5py
+            with h5py.File(ckpt, "r") as f:
+                start.update({k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()})
+        results = analyse_injection(data, cfg, n, start)
     write_report(outdir, cfg, info, results, data, n)
     return results

@@ -175,6 +175,8 @@ def analyse_physiological(data: dict, cfg: dict, n: int) -> dict:
                         "peak-to-peak % change": float(np.ptp(A) / A[0] * 100),
                         "dura radial peak-to-peak [um]": float(np.ptp(c[f"sections.dura_radial_{lv}"]) * 1e6)}
     out["sas area"] = area
+    p_fm = c["fluid.mean_pressure_foramen_magnum"]
+    out["fm pressure envelope mean [Pa]"] = float(0.5 * (p_fm.max() + p_fm.min()))
     icp = c["poroelastic.icp"]
     out["icp"] = {"max [Pa]": float(icp.max()), "min [Pa]": float(icp.min()), "mean [Pa]": float(icp.mean()),
                   "envelope mean [Pa]": float(0.5 * (icp.max() + icp.min())),
@@ -248,7 +250,14 @@ def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None) -> dict
     base = float(start["icp_envelope_mean"]) if start else float(mid[0])
     t_end = par["injection_start"] + par["injection_duration"]
     k_end = int(np.argmin(np.abs((tm + 0.5 * cfg["time"]["cycle_period"]) - t_end)))
-    rise = float(mid[k_end] - base)
+    finished = bool(t[-1] >= t_end - 1e-9)
+    rise = float(mid[k_end] - base) if finished else math.nan
+    # the CSF side: the FM cross-section pressure's envelope mean (the brain's
+    # interior pore pressure lags it: tiny permeability, Sigma^c springs)
+    _, _, _, mid_fm = cycle_envelopes(t, data["fluid.mean_pressure_foramen_magnum"], n)
+    base_fm = float(start["fm_pressure_envelope_mean"]) if start and "fm_pressure_envelope_mean" in start \
+        else float(mid_fm[0])
+    rise_fm = float(mid_fm[k_end] - base_fm) if finished else math.nan
     q_in = data.get("fluid.injection_rate_ml_per_s", np.zeros_like(t))
     q_out = data.get("valve.absorption_rate_ml_per_s", np.zeros_like(t))
     V_in, V_out = np.cumsum(q_in) * dt, np.cumsum(q_out) * dt
@@ -257,7 +266,9 @@ def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None) -> dict
     out = {"baseline ICP (envelope mean, last physiological cycle) [Pa]": base,
            "injected volume [mL]": par["injection_volume"] / ML,
            "end of injection [s]": t_end,
+           "injection finished": finished,
            "ICP rise at the end of the injection [Pa]": rise,
+           "CSF pressure rise at the FM at the end of the injection [Pa]": rise_fm,
            "upper-envelope rise at the end of the injection [Pa]": float(up[k_end] - (start or {}).get("icp_max", up[0])),
            "max envelope-mean ICP [Pa]": float(mid.max()),
            "absorbed volume at the end of the injection [mL]": float(V_out[i_end]),
@@ -272,8 +283,11 @@ def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None) -> dict
     beta = par["absorption_coefficient"]
     if rise > 0:
         C = (V_in[i_end] - V_out[i_end]) / rise           # [mL/Pa]
+        C_fm = (V_in[i_end] - V_out[i_end]) / rise_fm if rise_fm > 0 else math.nan
         out["0D"] = {"compliance from the injection (V_inj - V_abs)/rise [mL/Pa]": float(C),
                      "time constant C/beta [s]": float(C * ML / beta),
+                     "compliance from the CSF pressure rise at the FM [mL/Pa]": float(C_fm),
+                     "time constant C_FM/beta [s]": float(C_fm * ML / beta),
                      "from the parameters": compliance_0d(par, cfg["geometry"]["dimensions"])}
     out["seed ICP rise [Pa]"] = SEED["icp_rise_1ml"] if par["injection_volume"] < 3 * ML else SEED["icp_rise_5ml"]
     out["rise / seed's"] = rise / out["seed ICP rise [Pa]"]
@@ -525,7 +539,12 @@ def report_physiological(res: dict) -> list[str]:
 
 
 def report_injection(res: dict, others: dict) -> list[str]:
-    L = ["| quantity | this model | seed | range (source) | |", "|---|---|---|---|---|"]
+    L = []
+    if not res["injection finished"] or res["simulated until [s]"] < 299.0:
+        L += [f"**The run stopped at t = {res['simulated until [s]']:g} s** (of 300 s): "
+              + ("the injection did not finish, no rise is reported." if not res["injection finished"]
+                 else "the recovery fit covers only the simulated part."), ""]
+    L += ["| quantity | this model | seed | range (source) | |", "|---|---|---|---|---|"]
     rise = res["ICP rise at the end of the injection [Pa]"]
     seed = res["seed ICP rise [Pa]"]
     L.append(_row(f"ICP rise at the end of the {res['injected volume [mL]']:g} mL injection [Pa]", rise, seed,
@@ -546,6 +565,10 @@ def report_injection(res: dict, others: dict) -> list[str]:
         L.append(_row("craniospinal compliance (V_inj - V_abs)/rise [mL/Pa]",
                       z["compliance from the injection (V_inj - V_abs)/rise [mL/Pa]"], "", "", ""))
         L.append(_row("0D time constant C/beta [s]", z["time constant C/beta [s]"], "", "", ""))
+        L.append(_row("CSF pressure rise at the FM [Pa]; compliance from it [mL/Pa]; C_FM/beta [s]",
+                      f"{res['CSF pressure rise at the FM at the end of the injection [Pa]']:.1f}; "
+                      f"{z['compliance from the CSF pressure rise at the FM [mL/Pa]']:.3g}; "
+                      f"{z['time constant C_FM/beta [s]']:.0f}", "", "", ""))
         p = z["from the parameters"]
         L.append(_row("0D compliance from the parameters (c V^p + dural tube) [mL/Pa]",
                       f"{p['total C [mL/Pa]']:.3g} ({p['brain storage c V^p [mL/Pa]']:.3g} + "
