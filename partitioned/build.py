@@ -56,7 +56,7 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
         terms = {"blood_inflow": phys["blood_inflow"], "winkler_supports": phys["winkler_supports"],
                  "winkler_direction": {"sigma_brain_stem": phys["winkler_brain_stem"],
                                        "sigma_spinal": phys["winkler_spinal"]},
-                 "clamped": clamped}
+                 "clamped": clamped, "axial_direction": 2 if mode == "3d" else 1}
         if not phys["fluid"]:  # tissue only: CSF at rest pressure on Sigma
             terms["drained"] = [n for n in SIGMA_NAMES if n in present]
         subs["poroelastic"] = PoroelasticSolver(sub, mode, params, dt, terms=terms,

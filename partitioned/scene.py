@@ -72,6 +72,22 @@ class Scene:
         for s in SUBSOLVERS:
             if s not in self.subsolvers:
                 lines.append(f"  left out : {s} subsolver")
+        phys, opts = cfg["physics"], geo["options"]
+        if phys["poroelastic"] and phys["winkler_supports"]:
+            lines.append(f"  supports : Winkler on Sigma^b {phys['winkler_brain_stem']}, on Sigma^s "
+                         f"{phys['winkler_spinal']} (seed: normal, normal)")
+        if geo["generator"] == "cns" and phys["fluid"]:
+            cis = opts.get("cisterns", "basal")
+            lines.append("  cisterns : " + ("none (trabecular SAS throughout, the seed's)" if cis == "none"
+                                            else "basal, " + ("with" if phys["trabecular_cisterns"] else "without")
+                                            + " Brinkman drag"))
+        pro = cfg["protocol"]
+        if pro["kind"] == "physiological":
+            lines.append(f"  protocol : physiological, cycles until the change is < "
+                         f"{t['periodicity_tolerance']:g} (at most {pro['max_cycles']}); checkpoint "
+                         f"{pro['checkpoint']}")
+        elif pro["kind"] == "injection":
+            lines.append(f"  protocol : injection from {pro['initial_state']} (its end is t = 0)")
         for c in self.couplings:
             lines.append(f"  coupling : {c}")
         for w in self.walls:

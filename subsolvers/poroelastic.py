@@ -147,8 +147,11 @@ class PoroelasticSolver(Subsolver):
         ``fluid_source``: [(amplitude(t), ufl scalar)] [1/s], added to g;
         ``boundary_inflow``: [(facet name, amplitude(t), ufl scalar)] [m/s],
         prescribed inflow K grad p . n^p (added to the Sigma flux there);
-        ``level_positions``: {level: x[1] height [m]} of the spinal levels
-        for the cord-displacement QoIs (see :meth:`quantities`).
+        ``level_positions``: {level: height [m] along the caudocranial
+        coordinate} of the spinal levels for the cord-displacement QoIs (see
+        :meth:`quantities`);
+        ``axial_direction`` [1]: index of the caudocranial coordinate (2 for
+        the 3D generators, which build z up).
         The ufl expressions may use ``ufl.SpatialCoordinate(submesh.mesh)``;
         each is assembled once, rhs(t) only scales it.
     petsc_options : extra options for :class:`DirectSolver`.
@@ -174,6 +177,7 @@ class PoroelasticSolver(Subsolver):
         self.params = prm = {**DEFAULTS, **dict(params)}
         terms = dict(terms or {})
         self.terms = terms
+        self.axial = int(terms.get("axial_direction", 1))
         ct, ft = submesh.cell_tags, submesh.facet_tags
         tdim = mesh.topology.dim
         fdim = tdim - 1
@@ -473,7 +477,8 @@ class PoroelasticSolver(Subsolver):
         for level in T.SPINAL_LEVELS:
             tag = T.FACET[f"level_{level}"]
             if tag_present(ft, tag):
-                num = d[1] * r * one * ds(tag) + ufl.avg(d[1] * r * one) * dS(tag)
+                ax = self.axial
+                num = d[ax] * r * one * ds(tag) + ufl.avg(d[ax] * r * one) * dS(tag)
                 den = r * one * ds(tag) + ufl.avg(r * one) * dS(tag)
                 self._levels[level] = (dolfinx.fem.form(num), dolfinx.fem.form(den))
         # cross-sections of the tissue given by height (the CNS geometry tags
@@ -486,7 +491,7 @@ class PoroelasticSolver(Subsolver):
         self._d_work = dolfinx.fem.Function(self.V_d)
 
     def _section_samples(self, y: float):
-        """Sample points of the tissue cross-section x[1] = y with quadrature
+        """Sample points of the tissue cross-section x[axial] = y with quadrature
         weights (midpoint rule; r-weighted in axisymmetric mode): returns
         (points, owned cells, weights) of the points this rank evaluates.
         The extent is found by a coarse pass along x[0] >= 0 (the axis /
@@ -494,6 +499,8 @@ class PoroelasticSolver(Subsolver):
         None if the plane misses the tissue."""
         X = self.mesh.geometry.x
         gdim = self.mesh.geometry.dim
+        ax = self.axial
+        trans = [k for k in range(gdim) if k != ax]   # transverse coordinates
         xmax = self.comm.allreduce(float(X[:, 0].max()) if X.shape[0] else -math.inf, op=MPI.MAX)
         xmin = self.comm.allreduce(float(X[:, 0].min()) if X.shape[0] else math.inf, op=MPI.MIN)
         lo = xmin if (gdim == 2 and not self.c.axisymmetric) else max(xmin, 0.0)
@@ -507,7 +514,7 @@ class PoroelasticSolver(Subsolver):
         n0 = 512
         xs = lo + (np.arange(n0) + 0.5) * (xmax - lo) / n0
         pts = np.zeros((n0, 3))
-        pts[:, 0], pts[:, 1] = xs, y
+        pts[:, trans[0]], pts[:, ax] = xs, y
         _, hit = probe(pts)
         if not hit.any():
             return None      # e.g. L3 lies below the truncated cord: no QoI
@@ -520,13 +527,13 @@ class PoroelasticSolver(Subsolver):
             g = -R + (np.arange(m) + 0.5) * 2 * R / m
             gx, gz = np.meshgrid(g, g, indexing="ij")
             pts = np.zeros((m * m, 3))
-            pts[:, 0], pts[:, 1], pts[:, 2] = gx.ravel(), y, gz.ravel()
+            pts[:, trans[0]], pts[:, trans[1]], pts[:, ax] = gx.ravel(), gz.ravel(), y
             w = np.full(m * m, (2 * R / m) ** 2)
         else:
             m = 64
             xs = a + (np.arange(m) + 0.5) * (b - a) / m
             pts = np.zeros((m, 3))
-            pts[:, 0], pts[:, 1] = xs, y
+            pts[:, trans[0]], pts[:, ax] = xs, y
             w = np.full(m, (b - a) / m) * (xs if self.c.axisymmetric else 1.0)
         cells = compat.colliding_cells(self.mesh, pts)
         mine = cells >= 0
@@ -544,10 +551,10 @@ class PoroelasticSolver(Subsolver):
         pressure over the parenchyma), ``mean_pressure_<region>`` [Pa]
         (absolute), ``tissue_volume_change`` = int div d [m^3],
         ``max_displacement`` [m], ``displacement_<level>`` mean caudocranial
-        (+x[1]) displacement over the level's cross-section [m] (r-weighted in
+        (+x[axial]) displacement over the level's cross-section [m] (r-weighted in
         axisymmetric mode): exact integrals over ``level_<L>`` facets of this
         mesh if tagged, else sampled (64 points; 32 x 32 in 3D) on the plane
-        x[1] = y_L for the heights in ``terms["level_positions"]`` or
+        x[axial] = y_L for the heights in ``terms["level_positions"]`` or
         ``submesh.extra["level_positions"]`` ({level: y_L [m]})."""
         p0 = self.params["rest_pressure"]
         q = {}
@@ -566,7 +573,7 @@ class PoroelasticSolver(Subsolver):
         if self._samples:
             compat.sub_values(self.solution, self.map_d, self._d_work)
             for level, (pts, cells, w) in self._samples.items():
-                vals = self._d_work.eval(pts, cells)[:, 1] if len(cells) else np.zeros(0)
+                vals = self._d_work.eval(pts, cells)[:, self.axial] if len(cells) else np.zeros(0)
                 num = self.comm.allreduce(float(np.dot(w, vals)), op=MPI.SUM)
                 den = self.comm.allreduce(float(w.sum()), op=MPI.SUM)
                 q[f"displacement_{level}"] = num / den
