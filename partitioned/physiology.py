@@ -299,7 +299,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
     series = SeriesWriter(outdir / "series.h5", comm,
                           flush_every=n_cycle * max(1, len(times) // (100 * n_cycle)))
     recorder = QuantityRecorder(outdir, comm)
-    bar = _progress(len(times), progress and comm.rank == 0)
+    bar = _progress(len(times), 0, progress and comm.rank == 0)
     clock = {"solve": 0.0, "quantities": 0.0, "output": 0.0}
     iterations, changes, status = [], [], "completed"
     monitored = list(pro["monitored"])
