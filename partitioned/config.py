@@ -182,6 +182,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                           "physiological: where the periodic state is written"),
         "initial_state": Key((str,), "", "injection: the physiological run's checkpoint "
                              "(its time is this run's t = 0)"),
+        "control": Key((str,), "", "injection: output directory of the same run without "
+                       "injection (configs/cns_injection_control.toml); the ICP rise is then "
+                       "taken against it, which removes the slow drift of the periodic state"),
     },
     "output": {
         "directory": Key((str,), "results/{name}", "where results are written"),

@@ -367,7 +367,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
                         < tcfg["periodicity_tolerance"],
                         "change per cycle": changes}
                 else:
-                    results = analyse_injection(data, cfg, n_cycle, start)
+                    results = analyse_injection(data, cfg, n_cycle, start, _control(cfg))
             except Exception as exc:  # noqa: BLE001 (the run's data stay; say why there is no report)
                 info["analysis error"] = f"{type(exc).__name__}: {exc}"
         results = comm.bcast(results, root=0)
@@ -387,6 +387,16 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
     if comm.rank == 0:
         print(f"done: {len(iterations)} steps; {outdir}/report.md, summary.json, series.h5, *.png")
     return 0
+
+
+def _control(cfg: dict) -> dict | None:
+    """The control run's series (protocol.control), if it has any."""
+    where = cfg["protocol"]["control"]
+    if not where or Path(where).resolve() == Path(cfg["output"]["directory"]).resolve():
+        return None
+    if not ((Path(where) / "series.h5").exists() or (Path(where) / "quantities.csv").exists()):
+        return None
+    return read_series(Path(where))
 
 
 def rewrite_report(cfg: dict) -> dict:
@@ -409,6 +419,6 @@ def rewrite_report(cfg: dict) -> dict:
             import h5py
             with h5py.File(ckpt, "r") as f:
                 start.update({k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()})
-        results = analyse_injection(data, cfg, n, start)
+        results = analyse_injection(data, cfg, n, start, _control(cfg))
     write_report(outdir, cfg, info, results, data, n)
     return results

@@ -242,12 +242,24 @@ def exponential_fit(t, y, t0):
             "r2": 1 - float((res ** 2).sum()) / tot if tot > 0 else math.nan, "t0 [s]": float(t0)}
 
 
-def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None) -> dict:
+def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None,
+                      control: dict | None = None) -> dict:
+    """Injection quantities. Rises are taken against the checkpoint's
+    last-cycle envelope means (constant baselines) and, when the series of a
+    ``control`` run (same checkpoint, no injection) is given, against its
+    envelope means cycle by cycle: the periodic state still drifts slowly
+    (the brain's interior pore pressure consolidates over hundreds of cycles),
+    and the control removes that drift."""
     par, dt = cfg["parameters"], cfg["time"]["dt"]
     t = data["time"]
     icp = data["poroelastic.icp"]
     tm, up, lo, mid = cycle_envelopes(t, icp, n)
     base = float(start["icp_envelope_mean"]) if start else float(mid[0])
+    ctrl = None
+    if control is not None and len(control.get("time", [])) >= n:
+        _, _, _, c_icp = cycle_envelopes(control["time"], control["poroelastic.icp"], n)
+        _, _, _, c_fm = cycle_envelopes(control["time"], control["fluid.mean_pressure_foramen_magnum"], n)
+        ctrl = (c_icp, c_fm)
     t_end = par["injection_start"] + par["injection_duration"]
     k_end = int(np.argmin(np.abs((tm + 0.5 * cfg["time"]["cycle_period"]) - t_end)))
     finished = bool(t[-1] >= t_end - 1e-9)
@@ -258,6 +270,23 @@ def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None) -> dict
     base_fm = float(start["fm_pressure_envelope_mean"]) if start and "fm_pressure_envelope_mean" in start \
         else float(mid_fm[0])
     rise_fm = float(mid_fm[k_end] - base_fm) if finished else math.nan
+    vs_control = {}
+    if ctrl is not None:
+        m = min(len(mid), len(ctrl[0]))
+        covered = finished and k_end < m
+        vs_control = {
+            "control covers the end of the injection": bool(covered),
+            "control simulated until [s]": float(control["time"][-1]),
+            "ICP rise at the end of the injection vs control [Pa]":
+                float(mid[k_end] - ctrl[0][k_end]) if covered else math.nan,
+            "CSF pressure rise at the FM at the end of the injection vs control [Pa]":
+                float(mid_fm[k_end] - ctrl[1][k_end]) if covered else math.nan,
+            "drift of the control's ICP envelope mean over the injection [Pa]":
+                float(ctrl[0][min(k_end, m - 1)] - base)}
+        after = (tm > t_end) & (np.arange(len(tm)) < m)
+        if after.sum() >= 4:
+            vs_control["recovery fit vs control"] = exponential_fit(
+                tm[after], (mid - np.pad(ctrl[0], (0, max(0, len(mid) - m)))[:len(mid)])[after], t_end)
     q_in = data.get("fluid.injection_rate_ml_per_s", np.zeros_like(t))
     q_out = data.get("valve.absorption_rate_ml_per_s", np.zeros_like(t))
     V_in, V_out = np.cumsum(q_in) * dt, np.cumsum(q_out) * dt
@@ -276,7 +305,7 @@ def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None) -> dict
            "peak absorption rate [mL/s]": float(q_out.max()),
            "cumulative caudocranial FM flow at the end of the injection [mL]": float(fm[i_end]),
            "cumulative caudocranial FM flow at the end [mL]": float(fm[-1]),
-           "simulated until [s]": float(t[-1])}
+           "simulated until [s]": float(t[-1]), **vs_control}
     after = tm > t_end
     if after.sum() >= 4:
         out["recovery fit"] = exponential_fit(tm[after], mid[after], t_end)
@@ -290,7 +319,9 @@ def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None) -> dict
                      "time constant C_FM/beta [s]": float(C_fm * ML / beta),
                      "from the parameters": compliance_0d(par, cfg["geometry"]["dimensions"])}
     out["seed ICP rise [Pa]"] = SEED["icp_rise_1ml"] if par["injection_volume"] < 3 * ML else SEED["icp_rise_5ml"]
-    out["rise / seed's"] = rise / out["seed ICP rise [Pa]"]
+    best = out.get("ICP rise at the end of the injection vs control [Pa]", math.nan)
+    out["ICP rise [Pa] (vs control if available)"] = best if best == best else rise
+    out["rise / seed's"] = out["ICP rise [Pa] (vs control if available)"] / out["seed ICP rise [Pa]"]
     return out
 
 
@@ -545,21 +576,31 @@ def report_injection(res: dict, others: dict) -> list[str]:
               + ("the injection did not finish, no rise is reported." if not res["injection finished"]
                  else "the recovery fit covers only the simulated part."), ""]
     L += ["| quantity | this model | seed | range (source) | |", "|---|---|---|---|---|"]
-    rise = res["ICP rise at the end of the injection [Pa]"]
+    rise = res["ICP rise [Pa] (vs control if available)"]
     seed = res["seed ICP rise [Pa]"]
-    L.append(_row(f"ICP rise at the end of the {res['injected volume [mL]']:g} mL injection [Pa]", rise, seed,
+    how = "vs the control run" if res.get("ICP rise at the end of the injection vs control [Pa]", math.nan) == rise \
+        else "vs the last physiological cycle"
+    L.append(_row(f"ICP rise at the end of the {res['injected volume [mL]']:g} mL injection, {how} [Pa]", rise, seed,
                   f"{0.75 * seed:.0f}-{1.25 * seed:.0f} (±25 %, issue)", _verdict(rise, 0.75 * seed, 1.25 * seed)))
+    L.append(_row("ICP rise vs the last physiological cycle (includes the state's drift) [Pa]",
+                  res["ICP rise at the end of the injection [Pa]"], "", "", ""))
+    if "drift of the control's ICP envelope mean over the injection [Pa]" in res:
+        L.append(_row("drift of the control run's ICP over the injection [Pa]",
+                      res["drift of the control's ICP envelope mean over the injection [Pa]"], "", "", ""))
+        L.append(_row("CSF pressure rise at the FM vs control [Pa]",
+                      res["CSF pressure rise at the FM at the end of the injection vs control [Pa]"], "", "", ""))
     for name, other in others.items():
-        r_o = other.get("ICP rise at the end of the injection [Pa]")
+        r_o = other.get("ICP rise [Pa] (vs control if available)")
         v_o = other.get("injected volume [mL]")
         if r_o and v_o and v_o != res["injected volume [mL]"]:
             big, small = (rise, r_o) if res["injected volume [mL]"] > v_o else (r_o, rise)
             L.append(_row(f"ratio of rises (5 mL / 1 mL; with {name})", big / small, SEED["ratio"],
                           "4.5-5.0 (issue)", _verdict(big / small, 4.5, 5.0)))
-    fit = res.get("recovery fit", {})
-    if "tau [s]" in fit:
-        L.append(_row("recovery: exponential time constant [s] (fit r²)",
-                      f"{fit['tau [s]']:.0f} ({fit['r2']:.3f})", "near-exponential", "", ""))
+    for key in ("recovery fit", "recovery fit vs control"):
+        fit = res.get(key, {})
+        if "tau [s]" in fit:
+            L.append(_row(f"{key}: exponential time constant [s] (fit r²), fitted from {fit['t0 [s]']:g} s",
+                          f"{fit['tau [s]']:.0f} ({fit['r2']:.3f})", "near-exponential", "", ""))
     if "0D" in res:
         z = res["0D"]
         L.append(_row("craniospinal compliance (V_inj - V_abs)/rise [mL/Pa]",

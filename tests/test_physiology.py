@@ -53,6 +53,30 @@ def test_exponential_recovery_fit():
     assert fit["amplitude [Pa]"] == pytest.approx(150.0, rel=1e-6)
 
 
+def test_injection_rise_is_taken_against_the_control_run():
+    """A drifting baseline (the slow consolidation of the periodic state) cancels
+    against the control run; the constant-baseline rise keeps the drift."""
+    from partitioned.physiology_report import analyse_injection
+    cfg = load_config("configs/cns_injection_1ml.toml", ["protocol.kind=none",
+                                                          "parameters.absorption_threshold=1e4"])
+    n, dt = 80, 0.0125
+    t = dt * np.arange(1, 100 * n + 1)
+    drift = 700.0 - 0.5 * t                                  # -0.5 Pa/s
+    pulse = 300.0 * np.sin(2 * np.pi * t)                    # cardiac swing, envelope mean 0
+    response = 2.0 * np.minimum(np.ceil(t - 1e-9), 60.0)     # constant per cycle: 120 Pa in (59, 60]
+    series = lambda extra: {"time": t, "poroelastic.icp": drift + pulse + extra,  # noqa: E731
+                            "fluid.mean_pressure_foramen_magnum": drift + extra,
+                            "fluid.flow_rate_foramen_magnum": np.zeros_like(t)}
+    start = {"icp_envelope_mean": 700.0, "fm_pressure_envelope_mean": 700.0, "icp_max": 1000.0}
+    r = analyse_injection(series(response), cfg, n, start, control=series(0.0))
+    # envelopes of (control + a per-cycle constant) are the control's plus it: exact
+    assert r["ICP rise at the end of the injection vs control [Pa]"] == pytest.approx(120.0, rel=1e-12)
+    assert r["CSF pressure rise at the FM at the end of the injection vs control [Pa]"] == pytest.approx(120.0, rel=1e-12)
+    assert r["ICP rise [Pa] (vs control if available)"] == r["ICP rise at the end of the injection vs control [Pa]"]
+    # against the constant baseline the drift (-0.5 Pa/s, 59-60 s in) stays in
+    assert 120.0 - 0.5 * 60.0 <= r["ICP rise at the end of the injection [Pa]"] <= 120.0 - 0.5 * 59.0
+
+
 # ------------------------------------------------------------ config
 def test_injection_protocol_needs_its_checkpoint(tmp_path):
     with pytest.raises(ConfigError, match="protocol.initial_state.*no such file"):
