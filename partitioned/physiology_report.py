@@ -284,7 +284,7 @@ def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None,
             "drift of the control's ICP envelope mean over the injection [Pa]":
                 float(ctrl[0][min(k_end, m - 1)] - base)}
         after = (tm > t_end) & (np.arange(len(tm)) < m)
-        if after.sum() >= 4:
+        if after.sum() >= 20:
             vs_control["recovery fit vs control"] = exponential_fit(
                 tm[after], (mid - np.pad(ctrl[0], (0, max(0, len(mid) - m)))[:len(mid)])[after], t_end)
     q_in = data.get("fluid.injection_rate_ml_per_s", np.zeros_like(t))
@@ -307,7 +307,7 @@ def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None,
            "cumulative caudocranial FM flow at the end [mL]": float(fm[-1]),
            "simulated until [s]": float(t[-1]), **vs_control}
     after = tm > t_end
-    if after.sum() >= 4:
+    if after.sum() >= 20:   # a time constant of minutes needs tens of cycles of recovery
         out["recovery fit"] = exponential_fit(tm[after], mid[after], t_end)
     beta = par["absorption_coefficient"]
     if rise > 0:
