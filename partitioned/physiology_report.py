@@ -467,12 +467,17 @@ def figures_injection(outdir: Path, data: dict, res: dict, cfg: dict, n: int) ->
     a.plot(tm, up, "C1", lw=1, label="upper envelope")
     a.plot(tm, lo, "C2", lw=1, label="lower envelope")
     a.plot(tm, mid, "k", lw=1.5, label="envelope mean")
+    from partitioned.physiology import _control
+    control = _control(cfg)
+    if control is not None and len(control["time"]) >= n:
+        ct, _, _, cmid = cycle_envelopes(control["time"], control["poroelastic.icp"], n)
+        a.plot(ct, cmid, color="0.4", ls="--", lw=1, label="control (no injection)")
     fit = res.get("recovery fit", {})
     if "tau [s]" in fit:
         tt = tm[tm > fit["t0 [s]"]]
         a.plot(tt, fit["y_inf [Pa]"] + fit["amplitude [Pa]"] * np.exp(-(tt - fit["t0 [s]"]) / fit["tau [s]"]),
                "r--", label=f"exp fit, tau {fit['tau [s]']:.0f} s")
-    a.set(xlabel="time [s]", ylabel="ICP [Pa]", title=f"(a) ICP; rise {res['ICP rise at the end of the injection [Pa]']:.1f} Pa")
+    a.set(xlabel="time [s]", ylabel="ICP [Pa]", title=f"(a) ICP; rise {res['ICP rise [Pa] (vs control if available)']:.1f} Pa")
     a.legend(fontsize=7)
     q_in = data.get("fluid.injection_rate_ml_per_s", np.zeros_like(t))
     q_out = data.get("valve.absorption_rate_ml_per_s", np.zeros_like(t))
