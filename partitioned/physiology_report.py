@@ -531,7 +531,8 @@ def report_physiological(res: dict) -> list[str]:
     L = ["| quantity | this model | seed | range (source) | |", "|---|---|---|---|---|"]
     pw = res["pulse wave"]
     L.append(_row(f"PWS, peak craniocaudal flow fit over {', '.join(pw['levels'])} [m/s] (r² {pw['r2']:.3f})",
-                  pw["pws [m/s]"], SEED["pws"], "1.19-9.19 (in vivo)", _verdict(pw["pws [m/s]"], 1.19, 9.19)))
+                  pw["pws [m/s]"], SEED["pws"], "1.19-9.19 (in vivo)",
+                  _verdict(pw["pws [m/s]"], 1.19, 9.19) + (", **not a line** (r² < 0.8)" if pw["r2"] < 0.8 else "")))
     L.append(_row("monotonic peak times C2 -> L3", pw["monotonic peak times"], "yes", "", ""))
     pc = res["pulse wave C2-L1"]
     L.append(_row(f"PWS without L3 (C2-L1) [m/s] (r² {pc['r2']:.3f}; monotonic: {_fmt(pc['monotonic peak times'])})",
@@ -564,7 +565,7 @@ def report_physiological(res: dict) -> list[str]:
         seed = "≈1" if lv in ("C2", "C3", "C5", "C6", "L1", "L3") else "0.5-1"
         L.append(_row(f"max % change of SAS area {lv}", v, seed, "0.5-1 (DESIGN §6)", _verdict(v, 0.5, 1.0)))
     v = res["max |pressure relative to FM| [Pa]"]
-    L.append(_row("max |p - p_FM| along the spinal SAS [Pa]", v, "≈150", "", _verdict(v, 0, 150 * 1.25)))
+    L.append(_row("max |p - p_FM| along the spinal SAS [Pa]", v, "≈150", "", f"{v / SEED['relative_pressure']:.2f} × the seed's"))
     amp = [res["pressure"][k]["amplitude [Pa]"] for k in res["pressure"]]
     L.append(_row("pressure amplitude FM -> L3 [Pa]", " / ".join(f"{a:.0f}" for a in amp),
                   "growing craniocaudally", "", "growing" if amp[-1] > amp[0] else "**not growing**"))
