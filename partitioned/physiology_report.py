@@ -565,7 +565,7 @@ def report_physiological(res: dict) -> list[str]:
         seed = "≈1" if lv in ("C2", "C3", "C5", "C6", "L1", "L3") else "0.5-1"
         L.append(_row(f"max % change of SAS area {lv}", v, seed, "0.5-1 (DESIGN §6)", _verdict(v, 0.5, 1.0)))
     v = res["max |pressure relative to FM| [Pa]"]
-    L.append(_row("max |p - p_FM| along the spinal SAS [Pa]", v, "≈150", "", f"{v / SEED['relative_pressure']:.2f} × the seed's"))
+    L.append(_row("max abs(p - p_FM) along the spinal SAS [Pa]", v, "≈150", "", f"{v / SEED['relative_pressure']:.2f} × the seed's"))
     amp = [res["pressure"][k]["amplitude [Pa]"] for k in res["pressure"]]
     L.append(_row("pressure amplitude FM -> L3 [Pa]", " / ".join(f"{a:.0f}" for a in amp),
                   "growing craniocaudally", "", "growing" if amp[-1] > amp[0] else "**not growing**"))
