@@ -309,19 +309,22 @@ def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None,
     after = tm > t_end
     if after.sum() >= 20:   # a time constant of minutes needs tens of cycles of recovery
         out["recovery fit"] = exponential_fit(tm[after], mid[after], t_end)
+    out["seed ICP rise [Pa]"] = SEED["icp_rise_1ml"] if par["injection_volume"] < 3 * ML else SEED["icp_rise_5ml"]
+    best = out.get("ICP rise at the end of the injection vs control [Pa]", math.nan)
+    out["ICP rise [Pa] (vs control if available)"] = best if best == best else rise
+    out["rise / seed's"] = out["ICP rise [Pa] (vs control if available)"] / out["seed ICP rise [Pa]"]
     beta = par["absorption_coefficient"]
-    if rise > 0:
-        C = (V_in[i_end] - V_out[i_end]) / rise           # [mL/Pa]
-        C_fm = (V_in[i_end] - V_out[i_end]) / rise_fm if rise_fm > 0 else math.nan
+    rise_b = out["ICP rise [Pa] (vs control if available)"]
+    fm_b = out.get("CSF pressure rise at the FM at the end of the injection vs control [Pa]", math.nan)
+    fm_b = fm_b if fm_b == fm_b else rise_fm
+    if rise_b > 0:   # the rises vs control when there is one
+        C = (V_in[i_end] - V_out[i_end]) / rise_b           # [mL/Pa]
+        C_fm = (V_in[i_end] - V_out[i_end]) / fm_b if fm_b > 0 else math.nan
         out["0D"] = {"compliance from the injection (V_inj - V_abs)/rise [mL/Pa]": float(C),
                      "time constant C/beta [s]": float(C * ML / beta),
                      "compliance from the CSF pressure rise at the FM [mL/Pa]": float(C_fm),
                      "time constant C_FM/beta [s]": float(C_fm * ML / beta),
                      "from the parameters": compliance_0d(par, cfg["geometry"]["dimensions"])}
-    out["seed ICP rise [Pa]"] = SEED["icp_rise_1ml"] if par["injection_volume"] < 3 * ML else SEED["icp_rise_5ml"]
-    best = out.get("ICP rise at the end of the injection vs control [Pa]", math.nan)
-    out["ICP rise [Pa] (vs control if available)"] = best if best == best else rise
-    out["rise / seed's"] = out["ICP rise [Pa] (vs control if available)"] / out["seed ICP rise [Pa]"]
     return out
 
 
