@@ -309,6 +309,8 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
     def _stop(signum, frame):   # timeout/kill -TERM: leave through finally (report of what ran)
         raise SystemExit(128 + signum)
     previous_handler = signal.signal(signal.SIGTERM, _stop)
+    # Python's own SIGINT handler (the MPI transport of Debian 13 replaces it; see timeloop.run)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         for k, t in enumerate(times):
             c0 = _time.perf_counter()
