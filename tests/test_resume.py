@@ -100,7 +100,8 @@ def test_monolithic_resume_with_valve_equals_uninterrupted_run(tmp_path):
     settings = ["geometry.refinement=-2", "solver.kind=monolithic", "parameters.absorption_threshold=nan",
                 "time.cycle_period=0.05", "parameters.injection_start=0.05", "time.end_time=0.1",
                 "output.checkpoint_interval=0"]
-    cfg = {d: load_config(ROOT / "configs" / "cns_injection.toml",
+    settings.append("protocol.kind=none")   # the time loop, not the seed's protocol
+    cfg = {d: load_config(ROOT / "configs" / "cns_injection_1ml.toml",
                           settings + [f"output.directory={str(tmp_path / d)!r}"]) for d in ("ref", "split")}
     bundle = build_mesh_of(cfg["ref"])
     scene = Scene.from_config(cfg["ref"])
