@@ -5,7 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from partitioned.config import ConfigError, load_config
+from partitioned.config import ConfigError, check_initial_state, load_config
 from partitioned.scene import Scene
 
 
@@ -63,6 +63,7 @@ def cmd_run(args) -> int:
         cfg["output"]["directory"] = str(args.resume)
     outdir = Path(cfg["output"]["directory"])
     timeloop.check_output_directory(outdir)   # before any meshing
+    check_initial_state(cfg)
     if MPI.COMM_WORLD.rank == 0:
         print(scene.describe())
     bundle = _mesh(cfg, outdir / "mesh")

@@ -445,9 +445,6 @@ def _check_protocol(cfg):
             raise ConfigError("protocol.kind = 'injection' needs protocol.initial_state, the "
                               "checkpoint of the physiological run (protocol.kind = "
                               "'physiological' writes it)")
-        if not Path(pro["initial_state"]).is_file():
-            raise ConfigError(f"protocol.initial_state = {pro['initial_state']!r}: no such file; "
-                              "run the physiological scene first (configs/cns_physiological.toml)")
         if not (cfg["physics"]["injection"] and cfg["physics"]["absorption_valve"]):
             raise ConfigError("protocol.kind = 'injection' needs physics.injection = true and "
                               "physics.absorption_valve = true")
@@ -605,3 +602,13 @@ def load_config(path: str | Path | None = None, overrides=(), raw: dict | None =
     cfg = validate(apply_overrides(raw, overrides))
     cfg["_source"] = str(path) if path else "<dict>"
     return cfg
+
+
+def check_initial_state(cfg: dict):
+    """An injection starts from the physiological run's checkpoint: refuse
+    to run (before any meshing) when that file is not there yet. A config
+    naming it stays valid (``partitioned check``) before it exists."""
+    pro = cfg["protocol"]
+    if pro["kind"] == "injection" and not Path(pro["initial_state"]).is_file():
+        raise ConfigError(f"protocol.initial_state = {pro['initial_state']!r}: no such file; "
+                          "run the physiological scene first (configs/cns_physiological.toml)")

@@ -12,7 +12,7 @@ from mpi4py import MPI
 
 from partitioned import parameters as P
 from partitioned import tags as T
-from partitioned.config import ConfigError, load_config
+from partitioned.config import ConfigError, check_initial_state, load_config
 from partitioned.physiology import cycle_change
 from partitioned.physiology_report import exponential_fit, pulse_wave_speed
 
@@ -79,9 +79,10 @@ def test_injection_rise_is_taken_against_the_control_run():
 
 # ------------------------------------------------------------ config
 def test_injection_protocol_needs_its_checkpoint(tmp_path):
+    missing = load_config("configs/cns_injection_1ml.toml",
+                          [f"protocol.initial_state={str(tmp_path / 'none.h5')!r}"])
     with pytest.raises(ConfigError, match="protocol.initial_state.*no such file"):
-        load_config("configs/cns_injection_1ml.toml",
-                    [f"protocol.initial_state={str(tmp_path / 'none.h5')!r}"])
+        check_initial_state(missing)
     with pytest.raises(ConfigError, match="needs protocol.initial_state"):
         load_config("configs/cns_injection_1ml.toml", ["protocol.initial_state=''"])
     with pytest.raises(ConfigError, match="winkler_brain_stem.*'axial'"):
