@@ -81,6 +81,20 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_study(args) -> int:
+    from mpi4py import MPI
+    from partitioned import study
+    cfg, _ = _load(args)
+    outdir = Path(args.output or Path(cfg["output"]["directory"]) / "study")
+    s = study.run(cfg, outdir, quick=args.quick, tolerances=args.tolerances,
+                  max_iterations=args.max_iterations, steps=args.steps)
+    if MPI.COMM_WORLD.rank == 0:
+        print((outdir / "study_summary.md").read_text())
+        print(f"written: {outdir}/study.csv, study.md, study.png, study_summary.md "
+              f"({len(s.rows)} runs)")
+    return 0
+
+
 def cmd_verify(args) -> int:
     from partitioned import verify
     verify.run(Path(args.output), args.levels, args.physics or verify.PHYSICS, args.modes or verify.MODES)
@@ -108,6 +122,20 @@ def main(argv=None) -> int:
                    help="e.g. serial/iqn-ils parallel/constant:0.3 (default: all six)")
     p.add_argument("--output", help="directory (default: <output.directory>/compare)")
     p.set_defaults(func=cmd_compare)
+    p = sub.add_parser("study", help="error against run time: fine reference, monolithic "
+                       "levels, every coupling strategy x tolerance (CSV, markdown, Pareto PNG)")
+    _config_args(p)
+    p.add_argument("--quick", action="store_true",
+                   help="the 5-minute version: a few steps, one tolerance (see docs/study.md)")
+    p.add_argument("--tolerances", type=float, nargs="+", metavar="TOL",
+                   help="coupling tolerances (default 1e-4 1e-6 1e-8 1e-10; --quick: 1e-6)")
+    p.add_argument("--max-iterations", type=int, default=None,
+                   help="iteration cap per step of every partitioned run "
+                   "(default: the config's solver.max_iterations)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="simulated steps of the scene's dt (default: the scene's interval)")
+    p.add_argument("--output", help="directory (default: <output.directory>/study)")
+    p.set_defaults(func=cmd_study)
     p = sub.add_parser("verify", help="convergence studies of every subsolver: tables and plots")
     p.add_argument("--output", default="results/verify")
     p.add_argument("--levels", type=int, default=4)

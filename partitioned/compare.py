@@ -32,6 +32,8 @@ class RunRecord:
     wall_time: float = 0.0
     participant_time: dict = field(default_factory=dict)
     error: str = ""
+    setup_time: float = 0.0   # making the solver, and the monolithic factorisation [s]
+    loop_time: float = 0.0    # the time loop without that factorisation [s]
 
 
 def variant_config(cfg: dict, kind: str, scheme: str | None = None,
@@ -82,12 +84,17 @@ class InitialState:
 
 
 def run_method(cfg: dict, problem, initial: InitialState, steps: int | None = None,
-               outdir: Path | None = None) -> RunRecord:
-    """Run ``steps`` steps of ``cfg``'s solver on ``problem`` from ``initial``."""
+               outdir: Path | None = None, keep_solutions: bool = True,
+               on_step=None) -> RunRecord:
+    """Run ``steps`` steps of ``cfg``'s solver on ``problem`` from ``initial``;
+    ``on_step(k, t)`` is called after each accepted step (the subsolvers then
+    hold its solution), ``keep_solutions=False`` keeps only the quantities."""
     initial.restore()
     rec = RunRecord(method_name(cfg))
     times = steps_of(cfg)[:steps]
+    t0 = _time.perf_counter()
     solver = make_solver(cfg, problem, outdir)
+    rec.setup_time = _time.perf_counter() - t0
     t0 = _time.perf_counter()
     try:
         for k, t in enumerate(times):
@@ -96,12 +103,18 @@ def run_method(cfg: dict, problem, initial: InitialState, steps: int | None = No
             rec.iterations.append(report.iterations)
             for p, w in getattr(report, "wall_time", {}).items():
                 rec.participant_time[p] = rec.participant_time.get(p, 0.0) + w
-            rec.solutions.append({n: compat.petsc_vec(s.solution).array_r.copy()
-                                  for n, s in problem.subsolvers.items()})
+            if keep_solutions:
+                rec.solutions.append({n: compat.petsc_vec(s.solution).array_r.copy()
+                                      for n, s in problem.subsolvers.items()})
             rec.quantities.append(problem.quantities(t))
+            if on_step is not None:
+                on_step(k, t)
     except Exception as exc:  # a failing variant is a result, not a crash
         rec.error = f"{type(exc).__name__}: {exc}"
     rec.wall_time = _time.perf_counter() - t0
+    factorize = getattr(solver, "time_factorize", 0.0)  # monolithic: lazily in step 0
+    rec.setup_time += factorize
+    rec.loop_time = rec.wall_time - factorize
     if cfg["solver"]["kind"] == "monolithic":
         rec.participant_time = {"monolithic": rec.wall_time}
     return rec

@@ -1,0 +1,696 @@
+"""Error against run time (issue 10): which method buys which accuracy.
+
+``partitioned study CONFIG`` runs, on one scene,
+
+* a fine **monolithic reference**: mesh size and Δt halved once more than
+  the scene's (``REFERENCE_LEVEL``);
+* the **monolithic solve at three mesh/Δt levels** (``LEVELS``: mesh size and
+  Δt × 4, × 2, × 1 of the scene's), which gives the discretisation error;
+* every **coupling strategy** the config schema and the couplers' factory
+  know (:func:`strategies`: schemes × transmissions × accelerations, read at
+  run time, so a strategy added to the schema shows up here without an edit)
+  at the coupling tolerances ``TOLERANCES``, on the scene's own mesh and Δt.
+
+For each run: set-up and time-loop wall time apart, iterations per step,
+and the error against the reference
+
+* of every field (u^f, p^f, d^p, p^p, φ^p, u^d): relative L2 over the last
+  cycle, ``sqrt(Σ_t ||u_h(t) - u_ref(t)||² / Σ_t ||u_ref(t)||²)`` with the
+  spatial norm integrated on the reference's mesh (r-weighted in
+  axisymmetric mode) and t over the sample times (every step of the
+  coarsest level within the last cycle). The meshes are separate gmsh
+  meshes, not nested, so u_h is brought onto the reference mesh by **point
+  evaluation at the reference's dof coordinates** (its nodal interpolant in
+  the reference space); a reference node outside every cell of the coarser
+  mesh (curved boundaries and interfaces are polygons of different
+  resolution) is evaluated in the nearest cell's polynomial (extrapolation)
+  and counted in the ``extrapolated_nodes`` column;
+* of the quantities of interest (flow at the foramen magnum and C2, ICP,
+  cord displacement at C2): RMS over the last cycle of q_h - q_ref, relative
+  to the RMS of q_ref about its cycle mean (its pulsatile part: ICP is
+  ~600 Pa absolute with a pulse of a few Pa); and the pulse wave speed
+  (PWS), from the phase lag of the first cardiac harmonic of the flow along
+  the spinal levels, relative error.
+
+Partitioned runs are also compared with the monolithic solve of the *same*
+discretisation (``coupling_error``), in the same norm: the coupling error
+is below the discretisation error (the monolithic level-0 run against the
+reference) from some tolerance on, and tighter tolerances only cost time —
+the report names that tolerance for each strategy.
+
+Budget: every partitioned run has the iteration cap ``--max-iterations``
+(default: the config's ``solver.max_iterations``), printed in the report; a
+strategy that fails at a tolerance is not run at the tighter ones (the
+table says so, with the failure message of the looser run). Results are
+written after every run (``study.csv``/``study.md``), figures at the end.
+"""
+from __future__ import annotations
+
+import copy
+import itertools
+import math
+import time as _time
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+from partitioned import compat
+
+TOLERANCES = (1e-4, 1e-6, 1e-8, 1e-10)
+QUICK_TOLERANCES = (1e-6,)
+#: mesh size and dt factor 2^-level of the scene's (level 0 = the scene)
+LEVELS = (-2, -1, 0)
+REFERENCE_LEVEL = 1
+#: --quick: simulated steps of the scene's dt (the "last cycle" is then the
+#: whole simulated interval, which the report states)
+QUICK_STEPS = 8
+#: --quick: iteration cap per step (IQN-ILS needs ~950 in the first step of
+#: the default cns; Aitken and constant relaxation do not converge at all)
+QUICK_MAX_ITERATIONS = 1000
+#: acceleration keys that tune a method rather than define one: not
+#: enumerated as strategies (the config's values are used)
+TUNING_KEYS = ("type", "filter", "scaling")
+#: quantities of interest: label -> recorded quantity
+QOIS = {"flow_FM": "fluid.flow_rate_foramen_magnum", "flow_C2": "fluid.flow_rate_level_C2",
+        "ICP": "poroelastic.icp", "cord_C2": "poroelastic.displacement_C2"}
+#: the seed's symbols of each subsolver's fields, in the order of its space
+FIELD_LABELS = {"fluid": ("u^f", "p^f"), "poroelastic": ("d^p", "p^p", "phi^p"),
+                "dura": ("u^d",)}
+
+
+# --------------------------------------------------------------- strategies
+def _choice_axes(schema: dict, keys) -> list[list[tuple[str, object]]]:
+    """[[(key, value) for every choice] for every key with choices]."""
+    return [[(k, v) for v in schema[k].choices] for k in keys
+            if k in schema and schema[k].choices]
+
+
+def strategies(cfg: dict | None = None) -> list[dict]:
+    """Every coupling strategy the schema and the couplers' factory know:
+    scheme choices × every sub-section of ``[solver]`` that has a schema
+    ``<NAME>_SCHEMA`` in :mod:`partitioned.config` besides the acceleration
+    (e.g. ``[solver.transmission]``: every combination of its choice keys)
+    × acceleration types (× each choice key that applies to only that type
+    and is not a tuning key, e.g. an interface Newton's Jacobian).
+
+    Each strategy is ``{"name": str, "solver": {overrides of [solver]}}``."""
+    from couplers import acceleration as A
+    from partitioned import config as C
+    solver_schema = C.SCHEMA["solver"]
+    schemes = [("scheme", s) for s in solver_schema["scheme"].choices]
+    sections = []  # [(section, [{key: value}, ...])]
+    for name, key in solver_schema.items():
+        sub = getattr(C, f"{name.upper()}_SCHEMA", None)
+        if name == "acceleration" or key.types != (dict,) or not isinstance(sub, dict):
+            continue
+        axes = _choice_axes(sub, list(sub))
+        sections.append((name, [dict(c) for c in itertools.product(*axes)] or [{}]))
+    acc_schema = C.ACCELERATION_SCHEMA
+    allowed = getattr(A, "ALLOWED_KEYS", {})
+    accelerations = []
+    for typ in acc_schema["type"].choices:
+        own = [k for k in allowed.get(typ, ()) if k not in TUNING_KEYS
+               and sum(k in keys for keys in allowed.values()) == 1]
+        for combo in itertools.product(*_choice_axes(acc_schema, own)):
+            accelerations.append({"type": typ, **dict(combo)})
+    out = []
+    for (_, scheme), acc, *subs in itertools.product(schemes, accelerations,
+                                                     *[v for _, v in sections]):
+        solver = {"scheme": scheme, "acceleration": dict(acc)}
+        parts = [scheme, acc["type"] + "".join(f"[{v}]" for k, v in acc.items() if k != "type")]
+        for (section, _), values in zip(sections, subs):
+            solver[section] = dict(values)
+            if values:
+                parts.append("+".join(f"{k}={v}" for k, v in values.items()))
+        out.append({"name": "/".join(parts), "solver": solver})
+    return out
+
+
+def strategy_config(cfg: dict, strategy: dict, tolerance: float | None = None,
+                    max_iterations: int | None = None) -> dict:
+    """``cfg`` solved partitioned with ``strategy``; the config's other
+    acceleration settings (omega, reuse, ...) are kept where they apply."""
+    cfg = copy.deepcopy(cfg)
+    sol = cfg["solver"]
+    sol["kind"] = "partitioned"
+    for key, value in strategy["solver"].items():
+        if isinstance(value, dict):
+            sol.setdefault(key, {}).update(value)
+        else:
+            sol[key] = value
+    if tolerance is not None:
+        sol["relative_tolerance"] = tolerance
+    if max_iterations is not None:
+        sol["max_iterations"] = max_iterations
+    return cfg
+
+
+def level_config(cfg: dict, level: int, steps: int | None = None) -> dict:
+    """The scene monolithic with mesh size and dt × 2^-level; ``steps`` of
+    the scene's dt fix the simulated interval (default: the scene's)."""
+    from partitioned.config import end_time
+    cfg = copy.deepcopy(cfg)
+    t = cfg["time"]
+    t_end = t["start_time"] + steps * t["dt"] if steps else end_time(cfg)
+    cfg["solver"]["kind"] = "monolithic"
+    cfg["geometry"]["mesh_size"] = cfg["geometry"]["mesh_size"] * 2.0 ** (-level)
+    t["dt"] = t["dt"] * 2.0 ** (-level)
+    t["end_time"] = t_end
+    return cfg
+
+
+# --------------------------------------------------------------- fields
+class FieldViews:
+    """Each subsolver's fields as collapsed Functions (maps built once),
+    refreshed from the current solutions by :meth:`update`."""
+
+    def __init__(self, problem):
+        import dolfinx
+        self.problem = problem
+        self.functions, self._maps = {}, {}
+        for sub_name, sub in problem.subsolvers.items():
+            W = sub.solution.function_space
+            n = W.num_sub_spaces
+            labels = FIELD_LABELS.get(sub_name, ())
+            if n == 0 or W.dofmap.index_map_bs > 1:
+                key = f"{sub_name}.{labels[0] if labels else sub_name}"
+                self.functions[key] = sub.solution
+                continue
+            for i in range(n):
+                V, dofs = compat.collapse(W.sub(i))
+                key = f"{sub_name}.{labels[i] if i < len(labels) else i}"
+                self.functions[key] = dolfinx.fem.Function(V)
+                self._maps[key] = (sub, np.asarray(dofs))
+
+    def update(self) -> dict:
+        for key, (sub, dofs) in self._maps.items():
+            compat.sub_values(sub.solution, dofs, self.functions[key])
+        return self.functions
+
+
+def _owned(V) -> int:
+    return V.dofmap.index_map.size_local
+
+
+class PointTransfer:
+    """A Function on one mesh evaluated at the dof coordinates of a space on
+    another (non-nested) mesh, in parallel: every rank evaluates the points
+    inside its owned cells (the lowest such rank wins); a point in no cell is
+    evaluated in the cell with the nearest midpoint (extrapolation of that
+    cell's polynomial) and counted in ``extrapolated``."""
+
+    def __init__(self, source_space, target_space):
+        from scipy.spatial import cKDTree
+        comm = target_space.mesh.comm
+        self.comm = comm
+        self.target_space = target_space
+        n_own = _owned(target_space)
+        X = np.ascontiguousarray(target_space.tabulate_dof_coordinates()[:n_own])
+        counts = comm.allgather(n_own)
+        self.offset = int(sum(counts[:comm.rank]))
+        self.n_own = n_own
+        pts = np.concatenate(comm.allgather(X)) if comm.size > 1 else X
+        mesh = source_space.mesh
+        cells = compat.colliding_cells(mesh, pts)
+        found = np.where(cells >= 0, comm.rank, comm.size).astype(np.int32)
+        owner = np.empty_like(found)
+        comm.Allreduce(found, owner, op=MPI.MIN)
+        missing = np.flatnonzero(owner == comm.size)
+        self.extrapolated = int(missing.size)
+        if missing.size:
+            tdim = mesh.topology.dim
+            nloc = mesh.topology.index_map(tdim).size_local
+            mids = mesh.geometry.x[compat.geometry_dofmap(mesh)[:nloc]].mean(axis=1)
+            dist = np.full(missing.size, np.inf)
+            near = np.full(missing.size, -1, dtype=np.int32)
+            if nloc:
+                dist, near = cKDTree(mids).query(pts[missing])
+            best = np.empty_like(dist)
+            comm.Allreduce(dist, best, op=MPI.MIN)
+            mine = np.where(dist == best, comm.rank, comm.size).astype(np.int32)
+            win = np.empty_like(mine)
+            comm.Allreduce(mine, win, op=MPI.MIN)
+            owner[missing] = win
+            cells[missing] = np.where(win == comm.rank, near, -1)
+        self.index = np.flatnonzero(owner == comm.rank)
+        self.points = np.ascontiguousarray(pts[self.index])
+        self.cells = np.asarray(cells[self.index], dtype=np.int32)
+        self.n_total = pts.shape[0]
+
+    def __call__(self, source, target):
+        """Set ``target`` (on the target space) from ``source``."""
+        bs = self.target_space.dofmap.index_map_bs
+        values = np.zeros((self.n_total, bs))
+        if self.index.size:
+            values[self.index] = np.asarray(source.eval(self.points, self.cells)).reshape(-1, bs)
+        if self.comm.size > 1:
+            self.comm.Allreduce(MPI.IN_PLACE, values, op=MPI.SUM)
+        mine = values[self.offset:self.offset + self.n_own]
+        target.x.array[:self.n_own * bs] = mine.ravel()
+        target.x.scatter_forward()
+        return target
+
+
+class FieldError:
+    """Relative L2 errors over sample times of a problem's fields against
+    snapshots of a target problem's fields (``{key: {field: array}}``), in
+    the target's norm. A source on the target's own mesh is compared
+    directly; any other through a :class:`PointTransfer`."""
+
+    def __init__(self, target: FieldViews, snapshots: dict, axisymmetric: bool):
+        import dolfinx
+        import ufl
+        self.snapshots = snapshots
+        self.target = target
+        self._ref, self._diff, self._norm = {}, {}, {}
+        for name, f in target.functions.items():
+            V = f.function_space
+            self._ref[name] = dolfinx.fem.Function(V)
+            self._diff[name] = e = dolfinx.fem.Function(V)
+            r = ufl.SpatialCoordinate(V.mesh)[0] if axisymmetric else 1.0
+            self._norm[name] = dolfinx.fem.form(ufl.inner(e, e) * r * ufl.dx)
+        self._transfer = {}
+        self.extrapolated = 0
+
+    def attach(self, source: FieldViews):
+        """Prepare the comparison of ``source``'s fields (one plan per mesh)."""
+        self.source = source
+        self._transfer = {}
+        self.extrapolated = 0
+        for name, f in source.functions.items():
+            tgt = self.target.functions[name].function_space
+            if f.function_space.mesh is not tgt.mesh:
+                self._transfer[name] = PointTransfer(f.function_space, tgt)
+                self.extrapolated += self._transfer[name].extrapolated
+        self._num = {n: 0.0 for n in self.target.functions}
+        self._den = {n: 0.0 for n in self.target.functions}
+        self.samples = 0
+
+    def _sq(self, name) -> float:
+        import dolfinx
+        comm = self._diff[name].function_space.mesh.comm
+        return comm.allreduce(dolfinx.fem.assemble_scalar(self._norm[name]), op=MPI.SUM)
+
+    def observe(self, key):
+        """Accumulate the error at sample ``key`` if it is one."""
+        if key not in self.snapshots:
+            return
+        self.samples += 1
+        fields = self.source.update()
+        for name, f in fields.items():
+            ref, e = self._ref[name], self._diff[name]
+            ref.x.array[:] = self.snapshots[key][name]
+            if name in self._transfer:
+                self._transfer[name](f, e)
+            else:
+                e.x.array[:] = f.x.array
+            e.x.array[:] -= ref.x.array
+            num = self._sq(name)
+            e.x.array[:] = ref.x.array
+            self._num[name] += num
+            self._den[name] += self._sq(name)
+
+    def result(self) -> dict:
+        return {n: (math.sqrt(self._num[n] / self._den[n]) if self._den[n] > 0
+                    else math.sqrt(self._num[n])) if self.samples else math.nan
+                for n in self._num}
+
+
+# -------------------------------------------------------------- quantities
+def pulse_wave_speed(times, quantities: list[dict], period: float) -> float:
+    """PWS [m/s] along the spinal SAS: the phase lag of the first cardiac
+    harmonic of the flow at each spinal level (``partitioned.tags.
+    LEVEL_DEPTH``), least-squares delay per depth, over the samples given
+    (one cycle, uniform steps). nan with fewer than two levels."""
+    from partitioned.tags import LEVEL_DEPTH
+    t = np.asarray(times)
+    depth, delay = [], []
+    for level, z in sorted(LEVEL_DEPTH.items(), key=lambda kv: kv[1]):
+        key = f"fluid.flow_rate_level_{level}"
+        if not quantities or key not in quantities[0]:
+            continue
+        q = np.array([row[key] for row in quantities])
+        c = np.sum((q - q.mean()) * np.exp(-2j * np.pi * t / period))
+        depth.append(z)
+        delay.append(-np.angle(c))
+    if len(depth) < 2:
+        return math.nan
+    phase = np.unwrap(np.array(delay))
+    slope = np.polyfit(np.array(depth), phase * period / (2 * np.pi), 1)[0]  # s/m
+    return abs(1.0 / slope) if slope != 0 else math.inf
+
+
+def _last_cycle(times, period: float):
+    t_end = times[-1]
+    return [i for i, t in enumerate(times) if t > t_end - period + 1e-9 * period]
+
+
+def quantity_errors(run_times, run_q, ref_times, ref_q, period: float) -> dict:
+    """QoI errors over the last cycle (see the module docstring)."""
+    ref_by_time = {round(t, 9): q for t, q in zip(ref_times, ref_q)}
+    idx = [i for i in _last_cycle(run_times, period) if round(run_times[i], 9) in ref_by_time]
+    out = {}
+    if not idx:
+        return out
+    t = [run_times[i] for i in idx]
+    a = [run_q[i] for i in idx]
+    b = [ref_by_time[round(ti, 9)] for ti in t]
+    for label, key in QOIS.items():
+        if key not in b[0]:
+            continue
+        qa = np.array([q[key] for q in a])
+        qb = np.array([q[key] for q in b])
+        scale = np.sqrt(np.mean((qb - qb.mean()) ** 2))
+        out[f"err_{label}"] = float(np.sqrt(np.mean((qa - qb) ** 2)) / scale) if scale > 0 else math.nan
+    pa, pb = pulse_wave_speed(t, a, period), pulse_wave_speed(t, b, period)
+    if math.isfinite(pb):
+        out["err_PWS"] = abs(pa - pb) / pb
+        out["PWS_m_per_s"] = pa
+    return out
+
+
+# -------------------------------------------------------------------- runs
+class Snapshots:
+    """Field snapshots of a run at the sample times (its ``on_step`` hook)."""
+
+    def __init__(self, views: FieldViews, keys):
+        self.views, self.keys, self.data = views, set(keys), {}
+
+    def __call__(self, key):
+        if key in self.keys:
+            self.data[key] = {n: f.x.array.copy() for n, f in self.views.update().items()}
+
+
+def _sample_keys(cfg_levels, period):
+    """Integer sample keys round(t / dt_sample) of the last cycle, dt_sample
+    the coarsest level's dt (every level's steps hit them exactly)."""
+    from partitioned.timeloop import steps_of
+    coarse = max(cfg_levels, key=lambda c: c["time"]["dt"])
+    dt_s = coarse["time"]["dt"]
+    times = steps_of(coarse)
+    return dt_s, {int(round(times[i] / dt_s)) for i in _last_cycle(times, period)}
+
+
+def _key_of(t, dt_s):
+    k = t / dt_s
+    return int(round(k)) if abs(k - round(k)) < 1e-6 else None
+
+
+def _timed_run(cfg, problem, initial, hook, outdir=None):
+    from partitioned.compare import run_method
+    return run_method(cfg, problem, initial, outdir=outdir, keep_solutions=False, on_step=hook)
+
+
+def _run_row(kind, method, level, tolerance, rec, build_s, cfg):
+    its = rec.iterations or [0]
+    return {"kind": kind, "method": method, "level": level,
+            "mesh_size": cfg["geometry"]["mesh_size"], "dt_s": cfg["time"]["dt"],
+            "tolerance": tolerance, "steps": len(rec.iterations),
+            "mean_iterations": float(np.mean(its)), "max_iterations": int(max(its)),
+            "setup_s": build_s + rec.setup_time, "loop_s": rec.loop_time,
+            "wall_s": build_s + rec.setup_time + rec.loop_time,
+            "status": rec.error or "ok"}
+
+
+class Study:
+    """The study's runs and rows (see the module docstring)."""
+
+    def __init__(self, cfg: dict, outdir: Path, quick: bool = False, tolerances=None,
+                 max_iterations: int | None = None, levels=LEVELS, steps: int | None = None,
+                 strategy_filter=None, progress=print):
+        self.cfg = cfg
+        self.outdir = Path(outdir)
+        self.quick = quick
+        self.tolerances = tuple(tolerances or (QUICK_TOLERANCES if quick else TOLERANCES))
+        self.max_iterations = max_iterations or (QUICK_MAX_ITERATIONS if quick
+                                                 else cfg["solver"]["max_iterations"])
+        self.levels = tuple(levels)
+        self.steps = steps or (QUICK_STEPS if quick else None)
+        self.strategies = [s for s in strategies(cfg)
+                           if strategy_filter is None or strategy_filter(s["name"])]
+        self.rows = []
+        self.comm = MPI.COMM_WORLD
+        self.progress = progress if self.comm.rank == 0 else (lambda *a, **k: None)
+        self.axisymmetric = cfg["geometry"]["mode"] == "axisymmetric"
+        self.period = cfg["time"]["cycle_period"]
+
+    def _build(self, cfg):
+        from partitioned.build import build_problem
+        from partitioned.compare import InitialState
+        from partitioned.scene import Scene
+        t0 = _time.perf_counter()
+        problem = build_problem(cfg, Scene.from_config(cfg))
+        return problem, InitialState(problem), _time.perf_counter() - t0
+
+    def _interval(self, cfg):
+        from partitioned.config import end_time
+        return end_time(cfg) - cfg["time"]["start_time"]
+
+    def run(self):
+        from partitioned.timeloop import steps_of
+        ref_cfg = level_config(self.cfg, REFERENCE_LEVEL, self.steps)
+        level_cfgs = {lv: level_config(self.cfg, lv, self.steps) for lv in self.levels}
+        self.period = min(self.cfg["time"]["cycle_period"], self._interval(ref_cfg))
+        self.dt_s, keys = _sample_keys(list(level_cfgs.values()), self.period)
+        self.progress(f"study: reference (mesh size x{ref_cfg['geometry']['mesh_size']:g}, "
+                      f"dt = {ref_cfg['time']['dt']:g} s), levels {list(self.levels)}, "
+                      f"{len(self.strategies)} strategies x tolerances {list(self.tolerances)}, "
+                      f"iteration cap {self.max_iterations}, {len(keys)} field samples")
+        # the reference: snapshots at the sample times, every step's quantities
+        problem, initial, build_s = self._build(ref_cfg)
+        ref_views = FieldViews(problem)
+        snaps = Snapshots(ref_views, keys)
+        ref_times = steps_of(ref_cfg)
+        rec = _timed_run(ref_cfg, problem, initial,
+                         lambda k, t: snaps(_key_of(t, self.dt_s)))
+        if rec.error:
+            raise RuntimeError(f"study: the monolithic reference failed: {rec.error}")
+        self.ref = dict(times=ref_times, quantities=rec.quantities)
+        self.ref_error = FieldError(ref_views, snaps.data, self.axisymmetric)
+        row = _run_row("reference", "monolithic", REFERENCE_LEVEL, math.nan, rec, build_s, ref_cfg)
+        self._add(row)
+        for lv in self.levels:
+            self._level(lv, level_cfgs[lv])
+        del problem, initial
+
+    def _errors(self, error: FieldError, key_prefix: str) -> dict:
+        res = error.result()
+        out = {f"{key_prefix}{n}": v for n, v in res.items()}
+        out[f"{key_prefix}fields"] = max(res.values()) if res else math.nan
+        return out
+
+    def _level(self, lv, cfg):
+        from partitioned.timeloop import steps_of
+        problem, initial, build_s = self._build(cfg)
+        views = FieldViews(problem)
+        self.ref_error.attach(views)
+        times = steps_of(cfg)
+        own = Snapshots(views, set(self.ref_error.snapshots)) if lv == 0 else None
+
+        def hook(k, t):
+            key = _key_of(t, self.dt_s)
+            self.ref_error.observe(key)
+            if own is not None:
+                own(key)
+        rec = _timed_run(cfg, problem, initial, hook)
+        row = _run_row("monolithic", "monolithic", lv, math.nan, rec, build_s, cfg)
+        if not rec.error:
+            row.update(self._errors(self.ref_error, "err_"))
+            row.update(quantity_errors(times, rec.quantities, self.ref["times"],
+                                       self.ref["quantities"], self.period))
+        row["extrapolated_nodes"] = self.ref_error.extrapolated
+        self._add(row)
+        if lv != 0:
+            return
+        self.discretisation_error = row.get("err_fields", math.nan)
+        coupling = FieldError(views, own.data, self.axisymmetric)
+        for strategy in self.strategies:
+            failed = None
+            for tol in self.tolerances:
+                if failed:
+                    self._add({"kind": "partitioned", "method": strategy["name"], "level": 0,
+                               "tolerance": tol, "status": f"not run: failed at tolerance "
+                               f"{failed[0]:g} ({failed[1]})"})
+                    continue
+                pcfg = strategy_config(cfg, strategy, tol, self.max_iterations)
+                self.ref_error.attach(views)
+                coupling.attach(views)
+
+                def hook(k, t):
+                    key = _key_of(t, self.dt_s)
+                    self.ref_error.observe(key)
+                    coupling.observe(key)
+                self.progress(f"  {strategy['name']} at tolerance {tol:g} ...")
+                try:
+                    rec = _timed_run(pcfg, problem, initial, hook)
+                except Exception as exc:  # a strategy the solver cannot build is a result
+                    from partitioned.compare import RunRecord
+                    rec = RunRecord(strategy["name"], error=f"{type(exc).__name__}: {exc}")
+                row = _run_row("partitioned", strategy["name"], 0, tol, rec, build_s, pcfg)
+                if rec.error:
+                    failed = (tol, rec.error)
+                else:
+                    row.update(self._errors(self.ref_error, "err_"))
+                    row.update(quantity_errors(times, rec.quantities, self.ref["times"],
+                                               self.ref["quantities"], self.period))
+                    row.update(self._errors(coupling, "coupling_error_"))
+                self._add(row)
+
+    def _add(self, row):
+        self.rows.append(row)
+        status = row.get("status", "")
+        self.progress(f"  {row['kind']} {row['method']} level {row.get('level')} "
+                      f"tol {row.get('tolerance', math.nan):g}: "
+                      f"wall {row.get('wall_s', math.nan):.1f} s, "
+                      f"error {row.get('err_fields', math.nan):.3g}, {status[:120]}")
+        if self.comm.rank == 0:
+            write_rows(self.rows, self.outdir / "study")
+
+
+# ------------------------------------------------------------------ output
+def write_rows(rows, stem: Path):
+    from partitioned.verify import write_table
+    write_table(rows, stem)
+
+
+def wasted_tolerances(rows, discretisation_error: float) -> list[str]:
+    """For each strategy: from which tolerance on its coupling error is
+    below the discretisation error (tighter tolerances are wasted time)."""
+    lines = []
+    by_method = {}
+    for r in rows:
+        if r["kind"] == "partitioned":
+            by_method.setdefault(r["method"], []).append(r)
+    for method, rs in by_method.items():
+        rs = sorted(rs, key=lambda r: -r["tolerance"])  # loose -> tight
+        ok = [r for r in rs if r.get("status") == "ok"]
+        if not ok:
+            lines.append(f"* `{method}`: no tolerance converged ({rs[0].get('status', '')[:200]})")
+            continue
+        below = None
+        for r in ok:  # the loosest tolerance from which on every converged run is below
+            if all(s.get("coupling_error_fields", math.inf) < discretisation_error
+                   for s in ok if s["tolerance"] <= r["tolerance"]):
+                below = r
+                break
+        if below is None:
+            lines.append(f"* `{method}`: coupling error above the discretisation error "
+                         f"({discretisation_error:.2e}) at every converged tolerance")
+            continue
+        tighter = [r for r in ok if r["tolerance"] < below["tolerance"]]
+        extra = (f"; the tightest ({tighter[-1]['tolerance']:g}) costs "
+                 f"{tighter[-1]['wall_s'] - below['wall_s']:+.1f} s more for no visible gain"
+                 if tighter else "")
+        lines.append(f"* `{method}`: coupling error {below['coupling_error_fields']:.2e} < "
+                     f"discretisation error {discretisation_error:.2e} from tolerance "
+                     f"{below['tolerance']:g} on{extra}")
+    return lines
+
+
+def pareto_front(points):
+    """Indices of the non-dominated (time, error) points, by time."""
+    order = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1]))
+    front, best = [], math.inf
+    for i in order:
+        if points[i][1] < best:
+            front.append(i)
+            best = points[i][1]
+    return front
+
+
+def plot_pareto(rows, png: Path, title: str, discretisation_error: float = math.nan):
+    """Left: field error against the fine reference over wall time (log-log),
+    one marker per method, the Pareto front dashed. Right: the partitioned
+    runs' coupling error (against the monolithic solve of the same
+    discretisation) over wall time, with the discretisation error as a line.
+    Failed runs are listed under the axes with their messages."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(14, 6.5))
+    ok = [r for r in rows if r.get("status") == "ok" and r["kind"] != "reference"
+          and math.isfinite(r.get("err_fields", math.nan))]
+    methods = list(dict.fromkeys(r["method"] for r in ok))
+    markers = "osD^v<>pP*Xh"
+    points = []
+    for i, m in enumerate(methods):
+        rs = sorted((r for r in ok if r["method"] == m), key=lambda r: r["wall_s"])
+        x = [r["wall_s"] for r in rs]
+        style = dict(marker=markers[i % len(markers)], ms=7, lw=0.8, alpha=0.85, label=m)
+        y = [max(r["err_fields"], 1e-16) for r in rs]
+        line, = ax.loglog(x, y, **style)
+        for r, xx, yy in zip(rs, x, y):
+            tag = f"L{r['level']}" if r["kind"] == "monolithic" else f"{r['tolerance']:.0e}"
+            ax.annotate(tag, (xx, yy), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        points += list(zip(x, y))
+        if rs[0]["kind"] == "partitioned":
+            yc = [max(r.get("coupling_error_fields", math.nan), 1e-16) for r in rs]
+            bx.loglog(x, yc, color=line.get_color(), **style)
+            for r, xx, yy in zip(rs, x, yc):
+                bx.annotate(f"{r['tolerance']:.0e}", (xx, yy), fontsize=6, xytext=(3, 3),
+                            textcoords="offset points")
+    if points:
+        front = [points[i] for i in pareto_front(points)]
+        fx, fy = [p[0] for p in front], [p[1] for p in front]
+        ax.step(fx + [max(p[0] for p in points) * 1.5], fy + [fy[-1]], "k--", where="post",
+                lw=1.2, label="Pareto front")
+    if math.isfinite(discretisation_error):
+        bx.axhline(discretisation_error, color="k", ls=":",
+                   label=f"discretisation error (level 0) {discretisation_error:.2e}")
+    failed = [r for r in rows if r.get("status", "ok") != "ok" and not
+              str(r.get("status", "")).startswith("not run")]
+    if failed:
+        txt = "\n".join(f"{r['method']} @ tol {r.get('tolerance', math.nan):g}: "
+                        f"{str(r['status'])[:110]}" for r in failed[:14])
+        fig.text(0.01, 0.005, "failed (see study.md):\n" + txt, fontsize=6.5, va="bottom",
+                 color="firebrick", family="monospace")
+    ax.set_xlabel("wall time: set-up + time loop [s]")
+    ax.set_ylabel("max relative L2 field error vs fine reference (last cycle)")
+    ax.set_title(title, fontsize=9)
+    bx.set_xlabel("wall time: set-up + time loop [s]")
+    bx.set_ylabel("coupling error: max relative L2 vs monolithic, same mesh and dt")
+    bx.set_title("labels: coupling tolerance", fontsize=9)
+    for a in (ax, bx):
+        a.grid(alpha=0.3, which="both")
+        a.legend(fontsize=7, loc="best")
+    fig.tight_layout(rect=(0, 0.04 + 0.012 * min(len(failed), 14), 1, 1))
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+
+
+def write_report(study: Study):
+    """study.csv/.md (rows), study.png (Pareto), study_summary.md."""
+    out = study.outdir
+    write_rows(study.rows, out / "study")
+    d = getattr(study, "discretisation_error", math.nan)
+    plot_pareto(study.rows, out / "study.png",
+                f"{study.cfg['scene']['name']}: error against wall time "
+                f"(labels: monolithic level, or coupling tolerance)", d)
+    ref = study.rows[0]
+    lines = [f"# Error against run time: {study.cfg['scene']['name']}", "",
+             f"Reference: monolithic, mesh size x{2.0 ** -REFERENCE_LEVEL:g} and dt = "
+             f"{ref['dt_s']:g} s, {ref['steps']} steps ({ref['wall_s']:.1f} s). "
+             f"Monolithic levels {list(study.levels)} (mesh size and dt x 2^-level). "
+             f"Strategies: {len(study.strategies)}, tolerances {list(study.tolerances)}, "
+             f"iteration cap {study.max_iterations} per step. Field errors over the "
+             f"last {study.period:g} s, {len(study.ref_error.snapshots)} samples, point "
+             f"evaluation at the reference's dof coordinates.", "",
+             f"Discretisation error of the scene's own mesh and dt (monolithic level 0 vs "
+             f"reference, max over fields): **{d:.3e}**.", "",
+             "Where the coupling error falls below it:", ""]
+    lines += wasted_tolerances(study.rows, d)
+    lines += ["", "Table: `study.md` / `study.csv`; figure: `study.png`."]
+    (out / "study_summary.md").write_text("\n".join(lines) + "\n")
+    return out / "study_summary.md"
+
+
+def run(cfg: dict, outdir: Path, quick: bool = False, **kw) -> Study:
+    outdir = Path(outdir)
+    if MPI.COMM_WORLD.rank == 0:
+        outdir.mkdir(parents=True, exist_ok=True)
+    study = Study(cfg, outdir, quick=quick, **kw)
+    study.run()
+    if MPI.COMM_WORLD.rank == 0:
+        write_report(study)
+    return study
