@@ -95,6 +95,18 @@ def cmd_study(args) -> int:
     return 0
 
 
+def cmd_stability(args) -> int:
+    from mpi4py import MPI
+    from partitioned import sweeps
+    cfg, _ = _load(args)  # checked before any meshing
+    outdir = Path(args.output or Path(cfg["output"]["directory"]) / "stability")
+    rows = sweeps.run(args.config, args.overrides, outdir, steps=args.steps,
+                      max_iterations=args.max_iterations, only=args.only)
+    if MPI.COMM_WORLD.rank == 0:
+        print(f"written: {outdir}/sweep.csv, sweep.md, sweep.png ({len(rows)} rows)")
+    return 0
+
+
 def cmd_verify(args) -> int:
     from partitioned import verify
     verify.run(Path(args.output), args.levels, args.physics or verify.PHYSICS, args.modes or verify.MODES)
@@ -136,6 +148,16 @@ def main(argv=None) -> int:
                    help="simulated steps of the scene's dt (default: the scene's interval)")
     p.add_argument("--output", help="directory (default: <output.directory>/study)")
     p.set_defaults(func=cmd_study)
+    p = sub.add_parser("stability", help="stiff and extreme cases: one-parameter sweep, "
+                       "monolithic and every coupling strategy (CSV, markdown, PNG)")
+    _config_args(p)
+    p.add_argument("--steps", type=int, default=3, help="steps per case (default 3)")
+    p.add_argument("--max-iterations", type=int, default=None,
+                   help="iteration cap per step (default: the config's solver.max_iterations)")
+    p.add_argument("--only", nargs="*", metavar="PARAMETER",
+                   help="cases whose parameter label contains one of these (e.g. nu c dt)")
+    p.add_argument("--output", help="directory (default: <output.directory>/stability)")
+    p.set_defaults(func=cmd_stability)
     p = sub.add_parser("verify", help="convergence studies of every subsolver: tables and plots")
     p.add_argument("--output", default="results/verify")
     p.add_argument("--levels", type=int, default=4)

@@ -34,6 +34,7 @@ class RunRecord:
     error: str = ""
     setup_time: float = 0.0   # making the solver, and the monolithic factorisation [s]
     loop_time: float = 0.0    # the time loop without that factorisation [s]
+    failed_iterations: int = 0  # iterations of the step that failed (coupling errors)
 
 
 def variant_config(cfg: dict, kind: str, scheme: str | None = None,
@@ -87,8 +88,8 @@ def run_method(cfg: dict, problem, initial: InitialState, steps: int | None = No
                outdir: Path | None = None, keep_solutions: bool = True,
                on_step=None) -> RunRecord:
     """Run ``steps`` steps of ``cfg``'s solver on ``problem`` from ``initial``;
-    ``on_step(k, t)`` is called after each accepted step (the subsolvers then
-    hold its solution), ``keep_solutions=False`` keeps only the quantities."""
+    ``on_step(k, t, solver)`` is called after each accepted step (the
+    subsolvers then hold its solution), ``keep_solutions=False`` keeps only the quantities."""
     initial.restore()
     rec = RunRecord(method_name(cfg))
     times = steps_of(cfg)[:steps]
@@ -108,9 +109,10 @@ def run_method(cfg: dict, problem, initial: InitialState, steps: int | None = No
                                       for n, s in problem.subsolvers.items()})
             rec.quantities.append(problem.quantities(t))
             if on_step is not None:
-                on_step(k, t)
+                on_step(k, t, solver)
     except Exception as exc:  # a failing variant is a result, not a crash
         rec.error = f"{type(exc).__name__}: {exc}"
+        rec.failed_iterations = getattr(exc, "iteration", -1) + 1
     rec.wall_time = _time.perf_counter() - t0
     factorize = getattr(solver, "time_factorize", 0.0)  # monolithic: lazily in step 0
     rec.setup_time += factorize

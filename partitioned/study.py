@@ -398,8 +398,14 @@ def _key_of(t, dt_s):
 
 
 def _timed_run(cfg, problem, initial, hook, outdir=None):
+    """run_method with this process's CPU time of it (``rec.cpu_time``): on a
+    loaded machine the wall time says little, the CPU time is what the run
+    would take alone."""
     from partitioned.compare import run_method
-    return run_method(cfg, problem, initial, outdir=outdir, keep_solutions=False, on_step=hook)
+    c0 = _time.process_time()
+    rec = run_method(cfg, problem, initial, outdir=outdir, keep_solutions=False, on_step=hook)
+    rec.cpu_time = _time.process_time() - c0
+    return rec
 
 
 def _run_row(kind, method, level, tolerance, rec, build_s, cfg):
@@ -410,7 +416,7 @@ def _run_row(kind, method, level, tolerance, rec, build_s, cfg):
             "mean_iterations": float(np.mean(its)), "max_iterations": int(max(its)),
             "setup_s": build_s + rec.setup_time, "loop_s": rec.loop_time,
             "wall_s": build_s + rec.setup_time + rec.loop_time,
-            "status": rec.error or "ok"}
+            "cpu_s": getattr(rec, "cpu_time", math.nan), "status": rec.error or "ok"}
 
 
 class Study:
@@ -463,7 +469,7 @@ class Study:
         snaps = Snapshots(ref_views, keys)
         ref_times = steps_of(ref_cfg)
         rec = _timed_run(ref_cfg, problem, initial,
-                         lambda k, t: snaps(_key_of(t, self.dt_s)))
+                         lambda k, t, _: snaps(_key_of(t, self.dt_s)))
         if rec.error:
             raise RuntimeError(f"study: the monolithic reference failed: {rec.error}")
         self.ref = dict(times=ref_times, quantities=rec.quantities)
@@ -488,7 +494,7 @@ class Study:
         times = steps_of(cfg)
         own = Snapshots(views, set(self.ref_error.snapshots)) if lv == 0 else None
 
-        def hook(k, t):
+        def hook(k, t, _):
             key = _key_of(t, self.dt_s)
             self.ref_error.observe(key)
             if own is not None:
@@ -517,7 +523,7 @@ class Study:
                 self.ref_error.attach(views)
                 coupling.attach(views)
 
-                def hook(k, t):
+                def hook(k, t, _):
                     key = _key_of(t, self.dt_s)
                     self.ref_error.observe(key)
                     coupling.observe(key)

@@ -1,0 +1,97 @@
+"""The error-against-run-time study (issue 10, item 1), reduced: a small
+planar fluid-porous box in the regime where every acceleration converges
+(dt = 0.5 ms, c = 1e-4 1/Pa, gamma = 0.01, as in test_equivalence), three
+monolithic levels, a reference one level finer, the serial strategies at
+three coupling tolerances, 20 steps of the scene's dt.
+
+Asserted orderings (none of the numbers comes from the code under test):
+* a finer monolithic level has a smaller field error against the reference;
+* every converged strategy's coupling error (against the monolithic solve of
+  the same discretisation) falls with the tolerance;
+* at tolerances far below the discretisation error the partitioned run's
+  error against the reference is the monolithic level-0 error (the floor);
+* the report names the loosest tolerance as the one from which the coupling
+  error is below the discretisation error (here ~1e-4 against ~0.4).
+"""
+import math
+
+import pytest
+
+from partitioned import config as C
+from partitioned import study
+from partitioned.config import load_config
+
+pytestmark = [pytest.mark.fem, pytest.mark.slow]
+
+REGIME = ["time.dt=5e-4", "time.end_time=0.01", "parameters.storage_coefficient=1e-4",
+          "parameters.slip_rate_coefficient=0.01", "solver.max_iterations=300"]
+TOLERANCES = (1e-3, 1e-6, 1e-9)
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    cfg = load_config("configs/fluid_porous_box.toml", REGIME)
+    out = tmp_path_factory.mktemp("study")
+    s = study.run(cfg, out, tolerances=TOLERANCES,
+                  strategy_filter=lambda name: name.startswith("serial/"), progress=lambda *a: None)
+    return s, out
+
+
+def _rows(s, kind, method=None):
+    return [r for r in s.rows if r["kind"] == kind and (method is None or r["method"] == method)]
+
+
+def test_outputs_written(result):
+    s, out = result
+    for name in ("study.csv", "study.md", "study.png", "study_summary.md"):
+        assert (out / name).stat().st_size > 0, name
+    ref = _rows(s, "reference")[0]
+    assert ref["status"] == "ok" and ref["loop_s"] > 0 and ref["setup_s"] > 0
+
+
+def test_finer_monolithic_level_is_more_accurate(result):
+    s, _ = result
+    levels = sorted(_rows(s, "monolithic"), key=lambda r: r["level"])
+    assert [r["level"] for r in levels] == list(study.LEVELS)
+    errors = [r["err_fields"] for r in levels]
+    assert all(math.isfinite(e) for e in errors)
+    assert errors[0] > errors[1] > errors[2], errors
+    icp = [r["err_ICP"] for r in levels]
+    assert icp[0] > icp[1] > icp[2], icp
+
+
+def test_coupling_error_falls_with_tolerance_to_the_floor(result):
+    s, _ = result
+    floor = s.discretisation_error
+    converged = 0
+    for strategy in s.strategies:
+        rows = sorted(_rows(s, "partitioned", strategy["name"]), key=lambda r: -r["tolerance"])
+        ok = [r for r in rows if r["status"] == "ok"]
+        converged += bool(ok)
+        coupling = [r["coupling_error_fields"] for r in ok]
+        assert all(a > b for a, b in zip(coupling, coupling[1:])), (strategy["name"], coupling)
+        for r in ok:
+            if r["tolerance"] <= 1e-6:
+                # coupling error <= ~1e-5 against a floor ~0.4: the total
+                # error equals the floor to well within 1e-4 relative
+                assert abs(r["err_fields"] - floor) <= 1e-4 * floor, (strategy["name"], r)
+    assert converged >= 2  # aitken and iqn-ils converge in this regime
+
+
+def test_report_names_the_wasted_tolerances(result):
+    s, out = result
+    text = (out / "study_summary.md").read_text()
+    assert "from tolerance 0.001 on" in text  # coupling ~1e-4 < discretisation ~0.4
+
+
+def test_strategies_follow_the_schema(monkeypatch):
+    """Every scheme x acceleration choice of the schema is a strategy, and a
+    choice added to the schema shows up without any edit of the study."""
+    names = {s["name"] for s in study.strategies()}
+    for scheme in C.SCHEMA["solver"]["scheme"].choices:
+        for typ in C.ACCELERATION_SCHEMA["type"].choices:
+            assert any(n.startswith(f"{scheme}/{typ}") for n in names), (scheme, typ)
+    acc = dict(C.ACCELERATION_SCHEMA)
+    acc["type"] = C.Key((str,), "iqn-ils", "", choices=C.ACCELERATION_SCHEMA["type"].choices + ("novel",))
+    monkeypatch.setattr(C, "ACCELERATION_SCHEMA", acc)
+    assert {"serial/novel", "parallel/novel"} <= {s["name"] for s in study.strategies()}
