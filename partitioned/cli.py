@@ -100,8 +100,9 @@ def cmd_stability(args) -> int:
     from partitioned import sweeps
     cfg, _ = _load(args)  # checked before any meshing
     outdir = Path(args.output or Path(cfg["output"]["directory"]) / "stability")
+    keep = (lambda name: any(p in name for p in args.strategies)) if args.strategies else None
     rows = sweeps.run(args.config, args.overrides, outdir, steps=args.steps,
-                      max_iterations=args.max_iterations, only=args.only)
+                      max_iterations=args.max_iterations, only=args.only, strategy_filter=keep)
     if MPI.COMM_WORLD.rank == 0:
         print(f"written: {outdir}/sweep.csv, sweep.md, sweep.png ({len(rows)} rows)")
     return 0
@@ -153,7 +154,9 @@ def main(argv=None) -> int:
     _config_args(p)
     p.add_argument("--steps", type=int, default=3, help="steps per case (default 3)")
     p.add_argument("--max-iterations", type=int, default=None,
-                   help="iteration cap per step (default: the config's solver.max_iterations)")
+                   help="iteration cap per step (default 500)")
+    p.add_argument("--strategies", nargs="*", metavar="PATTERN",
+                   help="strategies whose name contains one of these (default: all)")
     p.add_argument("--only", nargs="*", metavar="PARAMETER",
                    help="cases whose parameter label contains one of these (e.g. nu c dt)")
     p.add_argument("--output", help="directory (default: <output.directory>/stability)")

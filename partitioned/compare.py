@@ -96,6 +96,7 @@ def run_method(cfg: dict, problem, initial: InitialState, steps: int | None = No
     t0 = _time.perf_counter()
     solver = make_solver(cfg, problem, outdir)
     rec.setup_time = _time.perf_counter() - t0
+    hook_time = 0.0
     t0 = _time.perf_counter()
     try:
         for k, t in enumerate(times):
@@ -108,12 +109,14 @@ def run_method(cfg: dict, problem, initial: InitialState, steps: int | None = No
                 rec.solutions.append({n: compat.petsc_vec(s.solution).array_r.copy()
                                       for n, s in problem.subsolvers.items()})
             rec.quantities.append(problem.quantities(t))
-            if on_step is not None:
+            if on_step is not None:  # its time is not the method's
+                h0 = _time.perf_counter()
                 on_step(k, t, solver)
+                hook_time += _time.perf_counter() - h0
     except Exception as exc:  # a failing variant is a result, not a crash
         rec.error = f"{type(exc).__name__}: {exc}"
         rec.failed_iterations = getattr(exc, "iteration", -1) + 1
-    rec.wall_time = _time.perf_counter() - t0
+    rec.wall_time = _time.perf_counter() - t0 - hook_time
     factorize = getattr(solver, "time_factorize", 0.0)  # monolithic: lazily in step 0
     rec.setup_time += factorize
     rec.loop_time = rec.wall_time - factorize

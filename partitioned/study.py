@@ -398,13 +398,20 @@ def _key_of(t, dt_s):
 
 
 def _timed_run(cfg, problem, initial, hook, outdir=None):
-    """run_method with this process's CPU time of it (``rec.cpu_time``): on a
-    loaded machine the wall time says little, the CPU time is what the run
-    would take alone."""
+    """run_method with this process's CPU time of it (``rec.cpu_time``, the
+    error evaluation in ``hook`` left out as in the wall times): on a loaded
+    machine the wall time says little, the CPU time is what the run would
+    take alone."""
     from partitioned.compare import run_method
+    spent = [0.0]
+
+    def timed(k, t, solver):
+        c = _time.process_time()
+        hook(k, t, solver)
+        spent[0] += _time.process_time() - c
     c0 = _time.process_time()
-    rec = run_method(cfg, problem, initial, outdir=outdir, keep_solutions=False, on_step=hook)
-    rec.cpu_time = _time.process_time() - c0
+    rec = run_method(cfg, problem, initial, outdir=outdir, keep_solutions=False, on_step=timed)
+    rec.cpu_time = _time.process_time() - c0 - spent[0]
     return rec
 
 

@@ -10,8 +10,7 @@ For each case (parameter, value) the scene is rebuilt and run for
 * every strategy of :func:`partitioned.study.strategies` (schemes ×
   transmissions × accelerations, read from the schema at run time) at the
   scene's coupling tolerance and the iteration cap ``max_iterations``
-  (default: the config's ``solver.max_iterations``; printed in every
-  table): converged or not, iterations per step (mean/max), the maximum
+  (default ``DEFAULT_MAX_ITERATIONS``; printed in every row and the figure): converged or not, iterations per step (mean/max), the maximum
   over steps of the relative difference to the monolithic solution
   (:func:`partitioned.compare.relative_difference`), and the failure
   message as the coupler raised it (divergence names step, iteration and
@@ -53,6 +52,10 @@ FAST_INJECTION = ("injection 50 mL/min", {"physics.injection": True, "parameters
                                           "parameters.injection_volume": 5e-6,
                                           "parameters.injection_duration": 6.0})
 DEFAULT_STEPS = 3
+#: iteration cap per step unless --max-iterations says otherwise: a budget
+#: (28 cases x every strategy), printed in every row and the figure; a
+#: strategy that needs more is reported as not converged at the cap
+DEFAULT_MAX_ITERATIONS = 500
 
 
 def _get(cfg, dotted):
@@ -158,7 +161,7 @@ def run_case(base_path, base_overrides, case, strategies, steps=DEFAULT_STEPS,
         cfg = _case_config(base_path, base_overrides, case, steps)
     except ConfigError as exc:  # e.g. an injection on a scene without its region
         return [{**base, "method": "(all)", "status": f"not applicable: {exc}"}]
-    cap = max_iterations or cfg["solver"]["max_iterations"]
+    cap = max_iterations or DEFAULT_MAX_ITERATIONS
     t0 = _time.perf_counter()
     problem = build_problem(cfg, Scene.from_config(cfg))
     initial = compare.InitialState(problem)
@@ -210,7 +213,7 @@ def run(config_path, overrides, outdir: Path, steps=DEFAULT_STEPS, max_iteration
             write(rows, outdir, cfg, steps)
     if comm.rank == 0:
         plot(rows, outdir / "sweep.png", f"{cfg['scene']['name']}: {steps} steps per case, "
-             f"iteration cap {max_iterations or cfg['solver']['max_iterations']}")
+             f"iteration cap {max_iterations or DEFAULT_MAX_ITERATIONS}")
     return rows
 
 
