@@ -87,15 +87,15 @@ def _choice_axes(schema: dict, keys) -> list[list[tuple[str, object]]]:
 
 
 def strategies(cfg: dict | None = None) -> list[dict]:
-    """Every coupling strategy the schema and the couplers' factory know:
-    scheme choices × every sub-section of ``[solver]`` that has a schema
-    ``<NAME>_SCHEMA`` in :mod:`partitioned.config` besides the acceleration
-    (e.g. ``[solver.transmission]``: every combination of its choice keys)
-    × acceleration types (× each choice key that applies to only that type
-    and is not a tuning key, e.g. an interface Newton's Jacobian).
+    """Every coupling strategy the schema knows: ``solver.scheme`` choices ×
+    every sub-table of ``[solver]`` with a schema ``<NAME>_SCHEMA`` in
+    :mod:`partitioned.config` besides the acceleration (e.g.
+    ``[solver.transmission]``: every combination of its choice keys) ×
+    acceleration types (``ACCELERATION_SCHEMA``, the table the couplers'
+    factory takes its keys from) × each choice key of that type that is not
+    a tuning key (e.g. an interface Newton's Jacobian, IQN-IMVJ's restart).
 
     Each strategy is ``{"name": str, "solver": {overrides of [solver]}}``."""
-    from couplers import acceleration as A
     from partitioned import config as C
     solver_schema = C.SCHEMA["solver"]
     schemes = [("scheme", s) for s in solver_schema["scheme"].choices]
@@ -106,13 +106,10 @@ def strategies(cfg: dict | None = None) -> list[dict]:
             continue
         axes = _choice_axes(sub, list(sub))
         sections.append((name, [dict(c) for c in itertools.product(*axes)] or [{}]))
-    acc_schema = C.ACCELERATION_SCHEMA
-    allowed = getattr(A, "ALLOWED_KEYS", {})
     accelerations = []
-    for typ in acc_schema["type"].choices:
-        own = [k for k in allowed.get(typ, ()) if k not in TUNING_KEYS
-               and sum(k in keys for keys in allowed.values()) == 1]
-        for combo in itertools.product(*_choice_axes(acc_schema, own)):
+    for typ, keys in C.ACCELERATION_SCHEMA.items():
+        own = [k for k in keys if k not in TUNING_KEYS]
+        for combo in itertools.product(*_choice_axes(keys, own)):
             accelerations.append({"type": typ, **dict(combo)})
     out = []
     for (_, scheme), acc, *subs in itertools.product(schemes, accelerations,
@@ -130,19 +127,19 @@ def strategies(cfg: dict | None = None) -> list[dict]:
 def strategy_config(cfg: dict, strategy: dict, tolerance: float | None = None,
                     max_iterations: int | None = None) -> dict:
     """``cfg`` solved partitioned with ``strategy``; the config's other
-    acceleration settings (omega, reuse, ...) are kept where they apply."""
-    cfg = copy.deepcopy(cfg)
-    sol = cfg["solver"]
-    sol["kind"] = "partitioned"
-    for key, value in strategy["solver"].items():
+    acceleration settings (omega, reuse, ...) are kept where the type has
+    them (:func:`partitioned.config.with_acceleration`)."""
+    from partitioned.compare import variant_config
+    sol_over = strategy["solver"]
+    cfg = variant_config(cfg, "partitioned", sol_over.get("scheme"), sol_over.get("acceleration"),
+                         tolerance, max_iterations)
+    for key, value in sol_over.items():
+        if key in ("scheme", "acceleration"):
+            continue
         if isinstance(value, dict):
-            sol.setdefault(key, {}).update(value)
+            cfg["solver"].setdefault(key, {}).update(value)
         else:
-            sol[key] = value
-    if tolerance is not None:
-        sol["relative_tolerance"] = tolerance
-    if max_iterations is not None:
-        sol["max_iterations"] = max_iterations
+            cfg["solver"][key] = value
     return cfg
 
 

@@ -85,13 +85,17 @@ def test_report_names_the_wasted_tolerances(result):
 
 
 def test_strategies_follow_the_schema(monkeypatch):
-    """Every scheme x acceleration choice of the schema is a strategy, and a
-    choice added to the schema shows up without any edit of the study."""
+    """Every scheme x acceleration type of the schema is a strategy, and a
+    type added to the schema shows up without any edit of the study."""
     names = {s["name"] for s in study.strategies()}
     for scheme in C.SCHEMA["solver"]["scheme"].choices:
-        for typ in C.ACCELERATION_SCHEMA["type"].choices:
+        for typ in C.ACCELERATION_SCHEMA:
             assert any(n.startswith(f"{scheme}/{typ}") for n in names), (scheme, typ)
     acc = dict(C.ACCELERATION_SCHEMA)
-    acc["type"] = C.Key((str,), "iqn-ils", "", choices=C.ACCELERATION_SCHEMA["type"].choices + ("novel",))
+    acc["novel"] = {"variant": C.Key((str,), "a", "", choices=("a", "b")),
+                    "scaling": C.Key((str,), "none", "", choices=("none", "value"))}
     monkeypatch.setattr(C, "ACCELERATION_SCHEMA", acc)
-    assert {"serial/novel", "parallel/novel"} <= {s["name"] for s in study.strategies()}
+    got = {s["name"] for s in study.strategies()}
+    # a choice key defines strategies, a tuning key (scaling) does not
+    assert {"serial/novel[a]", "serial/novel[b]", "parallel/novel[a]", "parallel/novel[b]"} <= got
+    assert not any("value" in n for n in got)
