@@ -262,7 +262,9 @@ def plot(rows, png: Path, title: str):
                 grid[i, j] = r["mean_iterations"]
                 txt = ("1 solve" if r["method"] == "monolithic"
                        else f"{r['mean_iterations']:.0f}/{r['max_iterations']}")
-                ax.text(j, i, txt, ha="center", va="center", fontsize=6.5)
+                dark = r["mean_iterations"] > math.sqrt(vmax)  # viridis_r: dark at the top
+                ax.text(j, i, txt, ha="center", va="center", fontsize=6.5,
+                        color="white" if dark else "black")
             else:
                 ax.add_patch(plt.Rectangle((j - 0.5, i - 0.5), 1, 1, color="#d62728"))
                 ax.text(j, i, _short(r), ha="center", va="center",
