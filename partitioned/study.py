@@ -343,8 +343,10 @@ def _last_cycle(times, period: float):
     return [i for i, t in enumerate(times) if t > t_end - period + 1e-9 * period]
 
 
-def quantity_errors(run_times, run_q, ref_times, ref_q, period: float) -> dict:
-    """QoI errors over the last cycle (see the module docstring)."""
+def quantity_errors(run_times, run_q, ref_times, ref_q, period: float,
+                    pws: bool = True) -> dict:
+    """QoI errors over the last cycle (see the module docstring); the PWS
+    only with ``pws`` (a whole cardiac cycle: its first harmonic)."""
     ref_by_time = {round(t, 9): q for t, q in zip(ref_times, ref_q)}
     idx = [i for i in _last_cycle(run_times, period) if round(run_times[i], 9) in ref_by_time]
     out = {}
@@ -359,8 +361,10 @@ def quantity_errors(run_times, run_q, ref_times, ref_q, period: float) -> dict:
         qa = np.array([q[key] for q in a])
         qb = np.array([q[key] for q in b])
         scale = np.sqrt(np.mean((qb - qb.mean()) ** 2))
-        out[f"err_{label}"] = float(np.sqrt(np.mean((qa - qb) ** 2)) / scale) if scale > 0 else math.nan
-    pa, pb = pulse_wave_speed(t, a, period), pulse_wave_speed(t, b, period)
+        rms = float(np.sqrt(np.mean((qa - qb) ** 2)))
+        out[f"err_{label}"] = rms / scale if scale > 0 else math.nan
+    pa, pb = (pulse_wave_speed(t, a, period), pulse_wave_speed(t, b, period)) if pws \
+        else (math.nan, math.nan)
     if math.isfinite(pb):
         out["err_PWS"] = abs(pa - pb) / pb
         out["PWS_m_per_s"] = pa
@@ -412,7 +416,7 @@ def _timed_run(cfg, problem, initial, hook, outdir=None):
     return rec
 
 
-def _run_row(kind, method, level, tolerance, rec, build_s, cfg):
+def _run_row(kind, method, level, tolerance, rec, build_s, cfg, build_cpu=0.0):
     its = rec.iterations or [0]
     return {"kind": kind, "method": method, "level": level,
             "mesh_size": cfg["geometry"]["mesh_size"], "dt_s": cfg["time"]["dt"],
@@ -420,7 +424,7 @@ def _run_row(kind, method, level, tolerance, rec, build_s, cfg):
             "mean_iterations": float(np.mean(its)), "max_iterations": int(max(its)),
             "setup_s": build_s + rec.setup_time, "loop_s": rec.loop_time,
             "wall_s": build_s + rec.setup_time + rec.loop_time,
-            "cpu_s": getattr(rec, "cpu_time", math.nan), "status": rec.error or "ok"}
+            "cpu_s": build_cpu + getattr(rec, "cpu_time", math.nan), "status": rec.error or "ok"}
 
 
 class Study:
@@ -449,9 +453,11 @@ class Study:
         from partitioned.build import build_problem
         from partitioned.compare import InitialState
         from partitioned.scene import Scene
-        t0 = _time.perf_counter()
+        t0, c0 = _time.perf_counter(), _time.process_time()
         problem = build_problem(cfg, Scene.from_config(cfg))
-        return problem, InitialState(problem), _time.perf_counter() - t0
+        initial = InitialState(problem)
+        self.build_cpu = _time.process_time() - c0
+        return problem, initial, _time.perf_counter() - t0
 
     def _interval(self, cfg):
         from partitioned.config import end_time
@@ -462,6 +468,7 @@ class Study:
         ref_cfg = level_config(self.cfg, REFERENCE_LEVEL, self.steps)
         level_cfgs = {lv: level_config(self.cfg, lv, self.steps) for lv in self.levels}
         self.period = min(self.cfg["time"]["cycle_period"], self._interval(ref_cfg))
+        self.whole_cycle = self.period == self.cfg["time"]["cycle_period"]
         self.dt_s, keys = _sample_keys(list(level_cfgs.values()), self.period)
         self.progress(f"study: reference (mesh size x{ref_cfg['geometry']['mesh_size']:g}, "
                       f"dt = {ref_cfg['time']['dt']:g} s), levels {list(self.levels)}, "
@@ -478,7 +485,8 @@ class Study:
             raise RuntimeError(f"study: the monolithic reference failed: {rec.error}")
         self.ref = dict(times=ref_times, quantities=rec.quantities)
         self.ref_error = FieldError(ref_views, snaps.data, self.axisymmetric)
-        row = _run_row("reference", "monolithic", REFERENCE_LEVEL, math.nan, rec, build_s, ref_cfg)
+        row = _run_row("reference", "monolithic", REFERENCE_LEVEL, math.nan, rec, build_s, ref_cfg,
+                       self.build_cpu)
         self._add(row)
         for lv in self.levels:
             self._level(lv, level_cfgs[lv])
@@ -504,11 +512,12 @@ class Study:
             if own is not None:
                 own(key)
         rec = _timed_run(cfg, problem, initial, hook)
-        row = _run_row("monolithic", "monolithic", lv, math.nan, rec, build_s, cfg)
+        level_cpu = self.build_cpu
+        row = _run_row("monolithic", "monolithic", lv, math.nan, rec, build_s, cfg, level_cpu)
         if not rec.error:
             row.update(self._errors(self.ref_error, "err_"))
             row.update(quantity_errors(times, rec.quantities, self.ref["times"],
-                                       self.ref["quantities"], self.period))
+                                       self.ref["quantities"], self.period, self.whole_cycle))
         row["extrapolated_nodes"] = self.ref_error.extrapolated
         self._add(row)
         if lv != 0:
@@ -537,13 +546,15 @@ class Study:
                 except Exception as exc:  # a strategy the solver cannot build is a result
                     from partitioned.compare import RunRecord
                     rec = RunRecord(strategy["name"], error=f"{type(exc).__name__}: {exc}")
-                row = _run_row("partitioned", strategy["name"], 0, tol, rec, build_s, pcfg)
+                row = _run_row("partitioned", strategy["name"], 0, tol, rec, build_s, pcfg,
+                               level_cpu)
                 if rec.error:
                     failed = (tol, rec.error)
                 else:
                     row.update(self._errors(self.ref_error, "err_"))
                     row.update(quantity_errors(times, rec.quantities, self.ref["times"],
-                                               self.ref["quantities"], self.period))
+                                               self.ref["quantities"], self.period,
+                                               self.whole_cycle))
                     row.update(self._errors(coupling, "coupling_error_"))
                 self._add(row)
 

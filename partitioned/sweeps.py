@@ -10,7 +10,8 @@ For each case (parameter, value) the scene is rebuilt and run for
 * every strategy of :func:`partitioned.study.strategies` (schemes ×
   transmissions × accelerations, read from the schema at run time) at the
   scene's coupling tolerance and the iteration cap ``max_iterations``
-  (default ``DEFAULT_MAX_ITERATIONS``; printed in every row and the figure): converged or not, iterations per step (mean/max), the maximum
+  (default ``DEFAULT_MAX_ITERATIONS``; printed in every row and the
+  figure): converged or not, iterations per step (mean/max), the maximum
   over steps of the relative difference to the monolithic solution
   (:func:`partitioned.compare.relative_difference`), and the failure
   message as the coupler raised it (divergence names step, iteration and
@@ -48,7 +49,8 @@ SWEEP = (
 )
 #: the seed's fast injection, 5 mL in 1 min, ten times faster: 5 mL in 6 s
 #: (50 mL/min), from t = 0 so that the swept steps see it
-FAST_INJECTION = ("injection 50 mL/min", {"physics.injection": True, "parameters.injection_start": 0.0,
+FAST_INJECTION = ("injection 50 mL/min", {"physics.injection": True,
+                                          "parameters.injection_start": 0.0,
                                           "parameters.injection_volume": 5e-6,
                                           "parameters.injection_duration": 6.0})
 DEFAULT_STEPS = 3
