@@ -25,7 +25,6 @@ reported as not converged, with the residuals the coupler reached.
 """
 from __future__ import annotations
 
-import copy
 import math
 import time as _time
 from pathlib import Path
