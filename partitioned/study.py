@@ -65,6 +65,10 @@ REFERENCE_LEVEL = 1
 #: --quick: simulated steps of the scene's dt (the "last cycle" is then the
 #: whole simulated interval, which the report states)
 QUICK_STEPS = 8
+#: --quick: every level one coarser (the partitioned runs at mesh size and
+#: dt x 2, the reference on the scene's own mesh and dt): a coupling
+#: iteration costs ~1/3 on the default cns
+QUICK_SHIFT = -1
 #: --quick: iteration cap per step (IQN-ILS needs ~950 in the first step of
 #: the default cns; Aitken and constant relaxation do not converge at all)
 QUICK_MAX_ITERATIONS = 1000
@@ -439,7 +443,10 @@ class Study:
         self.tolerances = tuple(tolerances or (QUICK_TOLERANCES if quick else TOLERANCES))
         self.max_iterations = max_iterations or (QUICK_MAX_ITERATIONS if quick
                                                  else cfg["solver"]["max_iterations"])
-        self.levels = tuple(levels)
+        self.shift = QUICK_SHIFT if quick else 0
+        self.levels = tuple(lv + self.shift for lv in levels)
+        self.reference_level = REFERENCE_LEVEL + self.shift
+        self.scene_level = self.shift  # where the partitioned runs are
         self.steps = steps or (QUICK_STEPS if quick else None)
         self.strategies = [s for s in strategies(cfg)
                            if strategy_filter is None or strategy_filter(s["name"])]
@@ -465,7 +472,7 @@ class Study:
 
     def run(self):
         from partitioned.timeloop import steps_of
-        ref_cfg = level_config(self.cfg, REFERENCE_LEVEL, self.steps)
+        ref_cfg = level_config(self.cfg, self.reference_level, self.steps)
         level_cfgs = {lv: level_config(self.cfg, lv, self.steps) for lv in self.levels}
         self.period = min(self.cfg["time"]["cycle_period"], self._interval(ref_cfg))
         self.whole_cycle = self.period == self.cfg["time"]["cycle_period"]
@@ -485,7 +492,8 @@ class Study:
             raise RuntimeError(f"study: the monolithic reference failed: {rec.error}")
         self.ref = dict(times=ref_times, quantities=rec.quantities)
         self.ref_error = FieldError(ref_views, snaps.data, self.axisymmetric)
-        row = _run_row("reference", "monolithic", REFERENCE_LEVEL, math.nan, rec, build_s, ref_cfg,
+        row = _run_row("reference", "monolithic", self.reference_level, math.nan, rec, build_s,
+                       ref_cfg,
                        self.build_cpu)
         self._add(row)
         for lv in self.levels:
@@ -504,7 +512,7 @@ class Study:
         views = FieldViews(problem)
         self.ref_error.attach(views)
         times = steps_of(cfg)
-        own = Snapshots(views, set(self.ref_error.snapshots)) if lv == 0 else None
+        own = Snapshots(views, set(self.ref_error.snapshots)) if lv == self.scene_level else None
 
         def hook(k, t, _):
             key = _key_of(t, self.dt_s)
@@ -520,7 +528,7 @@ class Study:
                                        self.ref["quantities"], self.period, self.whole_cycle))
         row["extrapolated_nodes"] = self.ref_error.extrapolated
         self._add(row)
-        if lv != 0:
+        if lv != self.scene_level:
             return
         self.discretisation_error = row.get("err_fields", math.nan)
         coupling = FieldError(views, own.data, self.axisymmetric)
@@ -528,7 +536,7 @@ class Study:
             failed = None
             for tol in self.tolerances:
                 if failed:
-                    self._add({"kind": "partitioned", "method": strategy["name"], "level": 0,
+                    self._add({"kind": "partitioned", "method": strategy["name"], "level": lv,
                                "tolerance": tol, "status": f"not run: failed at tolerance "
                                f"{failed[0]:g} ({failed[1]})"})
                     continue
@@ -546,7 +554,7 @@ class Study:
                 except Exception as exc:  # a strategy the solver cannot build is a result
                     from partitioned.compare import RunRecord
                     rec = RunRecord(strategy["name"], error=f"{type(exc).__name__}: {exc}")
-                row = _run_row("partitioned", strategy["name"], 0, tol, rec, build_s, pcfg,
+                row = _run_row("partitioned", strategy["name"], lv, tol, rec, build_s, pcfg,
                                level_cpu)
                 if rec.error:
                     failed = (tol, rec.error)
@@ -658,7 +666,7 @@ def plot_pareto(rows, png: Path, title: str, discretisation_error: float = math.
                 lw=1.2, label="Pareto front")
     if math.isfinite(discretisation_error):
         bx.axhline(discretisation_error, color="k", ls=":",
-                   label=f"discretisation error (level 0) {discretisation_error:.2e}")
+                   label=f"discretisation error {discretisation_error:.2e}")
     failed = [r for r in rows if r.get("status", "ok") != "ok" and not
               str(r.get("status", "")).startswith("not run")]
     if failed:
@@ -690,15 +698,18 @@ def write_report(study: Study):
                 f"(labels: monolithic level, or coupling tolerance)", d)
     ref = study.rows[0]
     lines = [f"# Error against run time: {study.cfg['scene']['name']}", "",
-             f"Reference: monolithic, mesh size x{2.0 ** -REFERENCE_LEVEL:g} and dt = "
+             f"Reference: monolithic, mesh size x{ref['mesh_size']:g} of the scene's and dt = "
              f"{ref['dt_s']:g} s, {ref['steps']} steps ({ref['wall_s']:.1f} s). "
-             f"Monolithic levels {list(study.levels)} (mesh size and dt x 2^-level). "
+             f"Monolithic levels {list(study.levels)} (mesh size and dt x 2^-level); "
+             f"partitioned runs on level {study.scene_level}"
+             + (" (--quick: every level one coarser than the scene's)" if study.shift else "")
+             + ". "
              f"Strategies: {len(study.strategies)}, tolerances {list(study.tolerances)}, "
              f"iteration cap {study.max_iterations} per step. Field errors over the "
              f"last {study.period:g} s, {len(study.ref_error.snapshots)} samples, point "
              f"evaluation at the reference's dof coordinates.", "",
-             f"Discretisation error of the scene's own mesh and dt (monolithic level 0 vs "
-             f"reference, max over fields): **{d:.3e}**.", "",
+             f"Discretisation error of the partitioned runs' mesh and dt (monolithic level "
+             f"{study.scene_level} vs reference, max over fields): **{d:.3e}**.", "",
              "Where the coupling error falls below it:", ""]
     lines += wasted_tolerances(study.rows, d)
     lines += ["", "Table: `study.md` / `study.csv`; figure: `study.png`."]
