@@ -96,8 +96,9 @@ def cmd_study(args) -> int:
     from partitioned import study
     cfg, _ = _load(args)
     outdir = Path(args.output or Path(cfg["output"]["directory"]) / "study")
+    keep = (lambda name: any(p in name for p in args.strategies)) if args.strategies else None
     s = study.run(cfg, outdir, quick=args.quick, tolerances=args.tolerances,
-                  max_iterations=args.max_iterations, steps=args.steps)
+                  max_iterations=args.max_iterations, steps=args.steps, strategy_filter=keep)
     if MPI.COMM_WORLD.rank == 0:
         print((outdir / "study_summary.md").read_text())
         print(f"written: {outdir}/study.csv, study.md, study.png, study_summary.md "
@@ -161,6 +162,8 @@ def main(argv=None) -> int:
                    "(default: the config's solver.max_iterations)")
     p.add_argument("--steps", type=int, default=None,
                    help="simulated steps of the scene's dt (default: the scene's interval)")
+    p.add_argument("--strategies", nargs="*", metavar="PATTERN",
+                   help="strategies whose name contains one of these (default: all)")
     p.add_argument("--output", help="directory (default: <output.directory>/study)")
     p.set_defaults(func=cmd_study)
     p = sub.add_parser("stability", help="stiff and extreme cases: one-parameter sweep, "
