@@ -38,6 +38,10 @@ is below the discretisation error (the monolithic level-0 run against the
 reference) from some tolerance on, and tighter tolerances only cost time —
 the report names that tolerance for each strategy.
 
+``--quick`` shifts every level one coarser (partitioned runs at mesh size
+and Δt × 2, the reference on the scene's own mesh), runs ``QUICK_STEPS``
+steps at ``QUICK_TOLERANCES`` with the cap ``QUICK_MAX_ITERATIONS``.
+
 Budget: every partitioned run has the iteration cap ``--max-iterations``
 (default: the config's ``solver.max_iterations``), printed in the report; a
 strategy that fails at a tolerance is not run at the tighter ones (the
