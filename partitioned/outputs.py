@@ -51,6 +51,7 @@ class QuantityRecorder:
         self._file = None
         self._columns = None
         self._keep = keep_steps_before
+        self.opened = False  # this recorder has (re)written the file
 
     def _open(self, row: dict):
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -65,6 +66,7 @@ class QuantityRecorder:
             kept = [r for r in old if int(r["step"]) < self._keep]
         self._file = open(self.path, "w", newline="")
         self._writer = csv.DictWriter(self._file, fieldnames=self._columns, extrasaction="ignore")
+        self.opened = True
         self._writer.writeheader()
         self._writer.writerows(kept)
 
@@ -189,8 +191,9 @@ class FieldWriter:
             datasets = []
             if keep_until is not None and comm.rank == 0:  # times past it are recomputed
                 datasets = [d for d in _read_pvd(index) if d[0] <= keep_until]
-            if comm.rank == 0:
+            if comm.rank == 0:  # the index lists only this run's times from the start
                 segment.parent.mkdir(parents=True, exist_ok=True)
+                _write_pvd(index, datasets)
             comm.barrier()
             vtk = dolfinx.io.VTKFile(sub.W.mesh.comm, str(segment), "w")
             self.files[name] = {"vtk": vtk, "group": group, "index": index, "segment": segment,
