@@ -66,6 +66,12 @@ def cmd_run(args) -> int:
     if MPI.COMM_WORLD.rank == 0:
         print(scene.describe())
     bundle = _mesh(cfg, outdir / "mesh")
+    if cfg["protocol"]["kind"] != "none":   # the seed's study (partitioned/physiology.py)
+        if args.resume is not None:
+            raise ConfigError("--resume continues time-loop runs; a protocol run restarts "
+                              "(the injections start from the physiological checkpoint)")
+        from partitioned import physiology
+        return physiology.run(cfg, scene, bundle)
     return timeloop.run(cfg, scene, bundle, resume=args.resume is not None)
 
 
