@@ -28,12 +28,17 @@ REGIME = ["time.dt=5e-4", "time.end_time=0.01", "parameters.storage_coefficient=
 TOLERANCES = (1e-3, 1e-6, 1e-9)
 
 
+def _serial_dn(name):
+    return name.startswith("serial/") and "robin" not in name
+
+
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
     cfg = load_config("configs/fluid_porous_box.toml", REGIME)
     out = tmp_path_factory.mktemp("study")
-    s = study.run(cfg, out, tolerances=TOLERANCES,
-                  strategy_filter=lambda name: name.startswith("serial/"), progress=lambda *a: None)
+    # the serial strategies with Dirichlet-Neumann transmission (the test budget)
+    s = study.run(cfg, out, tolerances=TOLERANCES, strategy_filter=_serial_dn,
+                  progress=lambda *a: None)
     return s, out
 
 
@@ -97,5 +102,11 @@ def test_strategies_follow_the_schema(monkeypatch):
     monkeypatch.setattr(C, "ACCELERATION_SCHEMA", acc)
     got = {s["name"] for s in study.strategies()}
     # a choice key defines strategies, a tuning key (scaling) does not
-    assert {"serial/novel[a]", "serial/novel[b]", "parallel/novel[a]", "parallel/novel[b]"} <= got
+    for prefix in ("serial/novel[a]", "serial/novel[b]", "parallel/novel[a]", "parallel/novel[b]"):
+        assert any(n == prefix or n.startswith(prefix + "/") for n in got), prefix
     assert not any("value" in n for n in got)
+    # every transmission choice of the schema multiplies the strategies
+    transmissions = getattr(C, "TRANSMISSION_SCHEMA", {})
+    for key, spec in transmissions.items():
+        for choice in spec.choices or ():
+            assert any(f"{key}={choice}" in n for n in got), (key, choice)

@@ -35,7 +35,8 @@ def _case(label, value):
 
 
 def _serial():
-    return [s for s in strategies() if s["name"].startswith("serial/")]
+    # serial, Dirichlet-Neumann transmission (the test budget)
+    return [s for s in strategies() if s["name"].startswith("serial/") and "robin" not in s["name"]]
 
 
 @pytest.fixture(scope="module")
@@ -57,10 +58,10 @@ def test_monolithic_and_best_strategy_agree(nearly_incompressible):
 
 
 def test_constant_relaxation_above_the_bound_diverges(nearly_incompressible):
-    row = next(r for r in nearly_incompressible if r["method"] == "serial/constant")
+    row = next(r for r in nearly_incompressible if r["method"].startswith("serial/constant"))
     omega = 1.5 * row["omega_max"]
     assert 0 < omega < 2
-    constant = [s for s in _serial() if s["name"] == "serial/constant"]
+    constant = [s for s in _serial() if s["name"].startswith("serial/constant")]
     rows = sweeps.run_case(CONFIG, REGIME + [f"solver.acceleration.omega={omega!r}"],
                            _case("nu^p", 0.49999), constant, steps=2, max_iterations=CAP,
                            spectra=False, progress=lambda *a: None)
