@@ -33,6 +33,9 @@ class RunRecord:
     wall_time: float = 0.0
     participant_time: dict = field(default_factory=dict)
     error: str = ""
+    setup_time: float = 0.0   # making the solver, and the monolithic factorisation [s]
+    loop_time: float = 0.0    # the time loop without that factorisation [s]
+    failed_iterations: int = 0  # iterations of the step that failed (coupling errors)
 
 
 def variant_config(cfg: dict, kind: str, scheme: str | None = None,
@@ -83,12 +86,18 @@ class InitialState:
 
 
 def run_method(cfg: dict, problem, initial: InitialState, steps: int | None = None,
-               outdir: Path | None = None) -> RunRecord:
-    """Run ``steps`` steps of ``cfg``'s solver on ``problem`` from ``initial``."""
+               outdir: Path | None = None, keep_solutions: bool = True,
+               on_step=None) -> RunRecord:
+    """Run ``steps`` steps of ``cfg``'s solver on ``problem`` from ``initial``;
+    ``on_step(k, t, solver)`` is called after each accepted step (the
+    subsolvers then hold its solution), ``keep_solutions=False`` keeps only the quantities."""
     initial.restore()
     rec = RunRecord(method_name(cfg))
     times = steps_of(cfg)[:steps]
+    t0 = _time.perf_counter()
     solver = make_solver(cfg, problem, outdir)
+    rec.setup_time = _time.perf_counter() - t0
+    hook_time = 0.0
     t0 = _time.perf_counter()
     try:
         for k, t in enumerate(times):
@@ -97,12 +106,21 @@ def run_method(cfg: dict, problem, initial: InitialState, steps: int | None = No
             rec.iterations.append(report.iterations)
             for p, w in getattr(report, "wall_time", {}).items():
                 rec.participant_time[p] = rec.participant_time.get(p, 0.0) + w
-            rec.solutions.append({n: compat.petsc_vec(s.solution).array_r.copy()
-                                  for n, s in problem.subsolvers.items()})
+            if keep_solutions:
+                rec.solutions.append({n: compat.petsc_vec(s.solution).array_r.copy()
+                                      for n, s in problem.subsolvers.items()})
             rec.quantities.append(problem.quantities(t))
+            if on_step is not None:  # its time is not the method's
+                h0 = _time.perf_counter()
+                on_step(k, t, solver)
+                hook_time += _time.perf_counter() - h0
     except Exception as exc:  # a failing variant is a result, not a crash
         rec.error = f"{type(exc).__name__}: {exc}"
-    rec.wall_time = _time.perf_counter() - t0
+        rec.failed_iterations = getattr(exc, "iteration", -1) + 1
+    rec.wall_time = _time.perf_counter() - t0 - hook_time
+    factorize = getattr(solver, "time_factorize", 0.0)  # monolithic: lazily in step 0
+    rec.setup_time += factorize
+    rec.loop_time = rec.wall_time - factorize
     if cfg["solver"]["kind"] == "monolithic":
         rec.participant_time = {"monolithic": rec.wall_time}
     return rec
