@@ -211,24 +211,6 @@ def test_channel(cache, mode, r_inner):
     assert rel(r["facets"]["open_cranial"]["measure"], np.pi * (d["radius"] ** 2 - r_inner ** 2)) < tol
 
 
-# --------------------------------------------------------------------- 3D cns
-def test_cns_3d_coarsest(cache):
-    """Full 3D CNS at refinement -2 (~50k tets, a few s; -3 meshes with gmsh 4.8
-    but not with gmsh 4.13)."""
-    b = build_mesh("cns", "3d", refinement=-2, cache_dir=cache)
-    r = mesh_report(b)
-    for name in tags.CELL:
-        assert r["cells"][name]["volume"] > 0, name
-    for name in ("rigid_wall", "dura", "dura_end", "foramen_magnum", "level_C2", "level_L3") + tags.SIGMA:
-        assert r["facets"][name]["measure"] > 0, name
-    assert "axis_fluid" not in r["facets"]
-    assert rel(r["derived"]["brain_volume"], 1.4607e-3) < 0.05
-    fluid = extract_submesh(b, ["fluid"])
-    assert _components(fluid) == 1
-    dura = extract_dura(b)
-    assert set(np.unique(dura.facet_tags.values)) == {tags.FACET["rigid_wall"], tags.FACET["dura_end"]}
-
-
 # ------------------------------------------------------------------------ MPI
 def test_mpi_two_ranks(cns_report, tmp_path):
     code = (

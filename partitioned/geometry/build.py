@@ -17,6 +17,7 @@ from . import generators as G
 # number of gmsh mesh generations in this process (the cache test reads it)
 GMSH_RUNS = 0
 LAST_TIMING: dict = {}
+LAST_HANDOVER: dict = {}  # what handover_model dropped/merged in this process (rank 0)
 
 
 @dataclass
@@ -99,6 +100,9 @@ def build_mesh(generator, mode, dimensions=None, refinement=0, mesh_size=1.0,
                 gmsh.model.remove()
                 gmsh.model.add(f"partitioned-{generator}")
                 gmsh.merge(path)
+            # fresh and cached alike: only what the physical groups reference
+            LAST_HANDOVER.clear()
+            LAST_HANDOVER.update(handover_model())
         except Exception as e:  # report on all ranks instead of hanging
             import traceback
             traceback.print_exc()
@@ -118,6 +122,95 @@ def build_mesh(generator, mode, dimensions=None, refinement=0, mesh_size=1.0,
     mesh.topology.create_connectivity(gdim - 1, gdim)
     return MeshBundle(mesh, ct, ft, mode, generator, dims, int(refinement), path,
                       float(mesh_size), opts, from_cache)
+
+
+# Coincident nodes closer than this (relative to the model's extent) are one
+# node: the .msh text keeps 16 significant digits, so true duplicates differ
+# by ~1e-16 of the extent, while the smallest edge of any generator here is
+# > 1e-5 of it (0.1 mm in a 1 m model); 1e-9 is far from both.
+DUPLICATE_TOLERANCE = 1e-9
+
+
+def handover_model() -> dict:
+    """Replace gmsh's current model by a discrete one that holds exactly what
+    its physical groups reference, numbered 1..N, for ``model_to_mesh``.
+
+    DOLFINx's ``extract_geometry`` (0.5.2 and 0.9) takes *every* node of the
+    model and asserts that the tags are exactly 1..N.  A revolved, fragmented
+    model violates that by luck: nodes of entities outside every physical
+    group (measured: 134 at 3D cns refinement -1, among them 29 coincident
+    pairs on the revolution seam) are dropped when the .msh is written, which
+    leaves gaps in the tags of the read-back (cached) model.  Here nodes
+    referenced by no cell are dropped, coincident referenced nodes are merged
+    (a crack otherwise), and nodes and elements are renumbered in order.
+    Facet nodes that no cell references are an error.  Returns counts."""
+    import gmsh
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+    m = gmsh.model
+    groups = []  # (dim, tag, name, [(element type, node tags)])
+    for dim, pg in m.getPhysicalGroups():
+        parts = []
+        for ent in m.getEntitiesForPhysicalGroup(dim, pg):
+            types, _, nodes = m.mesh.getElements(dim, ent)
+            parts += [(int(t), np.asarray(n, dtype=np.int64)) for t, n in zip(types, nodes)]
+        groups.append((dim, pg, m.getPhysicalName(dim, pg), parts))
+    if not groups:
+        raise ValueError("gmsh model has no physical groups: nothing to hand to DOLFINx")
+    tdim = max(g[0] for g in groups)
+    ntags, coords, _ = m.mesh.getNodes()
+    ntags = np.asarray(ntags, dtype=np.int64)
+    row = np.full(int(ntags.max()) + 1, -1, dtype=np.int64)
+    row[ntags] = np.arange(len(ntags))
+    X = np.asarray(coords).reshape(-1, 3)
+    ref = np.unique(np.concatenate([n for g in groups if g[0] == tdim for _, n in g[3]]))
+    other = np.concatenate([n for g in groups if g[0] != tdim for _, n in g[3]] or [ref])
+    if np.any(row[ref] < 0):
+        raise ValueError("gmsh elements reference nodes the model does not hold")
+    stray = np.setdiff1d(other, ref)
+    if stray.size:
+        raise ValueError(f"{stray.size} nodes of lower-dimensional physical groups belong to no cell")
+    Xr = X[row[ref]]
+    tol = DUPLICATE_TOLERANCE * float(np.ptp(Xr, axis=0).max())
+    pairs = np.array(sorted(cKDTree(Xr).query_pairs(tol)), dtype=np.int64).reshape(-1, 2)
+    n = len(ref)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    # labels are numbered in order of first appearance: node k of ref -> label[k]
+    nnew, label = connected_components(graph, directed=False)
+    first = np.full(nnew, n, dtype=np.int64)
+    np.minimum.at(first, label, np.arange(n))
+    new_of_tag = np.zeros(row.shape[0], dtype=np.int64)
+    new_of_tag[ref] = label + 1
+    name = m.getCurrent()
+    m.remove()
+    m.add(name)
+    # one discrete entity per (group, element type); all nodes on the first cell entity
+    ent_tag = {d: 0 for d in range(tdim + 1)}
+    elem_tag = 1
+    entities = []
+    for dim, pg, pname, parts in sorted(groups, key=lambda g: -g[0]):
+        ents = []
+        by_type: dict[int, list] = {}
+        for etype, nodes in parts:
+            by_type.setdefault(etype, []).append(nodes)
+        for etype, chunks in by_type.items():
+            ent_tag[dim] += 1
+            e = m.addDiscreteEntity(dim, ent_tag[dim])
+            if not entities:
+                m.mesh.addNodes(dim, e, np.arange(1, nnew + 1), Xr[first].ravel())
+            nodes = new_of_tag[np.concatenate(chunks)]
+            npe = m.mesh.getElementProperties(etype)[3]
+            ne = len(nodes) // npe
+            m.mesh.addElements(dim, e, [etype], [np.arange(elem_tag, elem_tag + ne)], [nodes])
+            elem_tag += ne
+            ents.append(e)
+            entities.append((dim, e))
+        m.addPhysicalGroup(dim, ents, pg)
+        if pname:
+            m.setPhysicalName(dim, pg, pname)
+    return {"nodes": nnew, "dropped_unreferenced": int(len(ntags) - n),
+            "merged_duplicates": int(n - nnew), "elements": int(elem_tag - 1)}
 
 
 def _gmsh_cleanup(own):
@@ -188,8 +281,6 @@ def _generate_once(generator, mode, dims, opts, refinement, mesh_size, strategy)
     gmsh.model.mesh.setSizeCallback(size_cb)
     gmsh.model.mesh.generate(tdim)
     _classify(prof, mode, generator, tdim)
-    gmsh.model.mesh.renumberNodes()
-    gmsh.model.mesh.renumberElements()
 
 
 def _classify(prof, mode, generator, tdim):
