@@ -1,0 +1,174 @@
+"""What partitioning buys in 3D (issue 11): memory and factorisation time of
+the monolithic solve against the three subsolvers', and wall time per step,
+on the 3D CNS scene (configs/cns_3d.toml). Prints a table and writes it
+(CSV + md); not a test.
+
+Each (refinement, solver) runs in its own process, so the peak resident set
+size (ru_maxrss) is that configuration's alone. Besides the RSS it reports
+MUMPS's own statistics per factorisation: INFOG(16)/(17) (estimated MB for
+the in-core factorisation after analysis, max/sum over processes),
+INFOG(21)/(22) (MB effectively used during factorisation, max/sum) and
+RINFOG(3) (flops of the elimination).
+
+    .venv-py3.11/bin/python benchmarks/partitioning_3d.py [--refinements -2 -1] [--steps 2]
+    mpirun -n 2 .venv-py3.11/bin/python benchmarks/partitioning_3d.py --child monolithic --refinement -2
+
+``--steps`` counts the steps timed after the first one (which holds the
+factorisations); the partitioned steps run the coupling of the config
+(IQN-ILS with the whole memory), ``--set`` overrides it, e.g.
+``--set solver.max_iterations=50``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "configs" / "cns_3d.toml"
+
+
+def _rss_gib() -> float:
+    """Peak resident set size of this process so far (Linux: kB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+
+
+def _mumps_stats(direct_solver) -> dict:
+    F = direct_solver.ksp.getPC().getFactorMatrix()
+    return {"est_max_MB": F.getMumpsInfog(16), "est_sum_MB": F.getMumpsInfog(17),
+            "used_max_MB": F.getMumpsInfog(21), "used_sum_MB": F.getMumpsInfog(22),
+            "flops": F.getMumpsRinfog(3)}
+
+
+def child(what: str, refinement: int, steps: int, overrides: list[str]) -> dict:
+    from mpi4py import MPI
+    from partitioned.build import build_mesh_of, build_problem
+    from partitioned.config import load_config
+    from partitioned.scene import Scene
+    from partitioned.timeloop import make_solver, steps_of
+    comm = MPI.COMM_WORLD
+    cfg = load_config(str(CONFIG), [f"geometry.refinement={refinement}", f"solver.kind={what}",
+                                    "output.field_interval=0"] + overrides)
+    t0 = time.perf_counter()
+    bundle = build_mesh_of(cfg)
+    problem = build_problem(cfg, Scene.from_config(cfg), bundle)
+    out = {"solver": what, "refinement": refinement, "processes": comm.size,
+           "cells": bundle.mesh.topology.index_map(3).size_global,
+           "build_s": time.perf_counter() - t0, "rss_build_GiB": comm.allreduce(_rss_gib(), MPI.MAX),
+           "dofs": {n: s.A.getSize()[0] for n, s in problem.subsolvers.items()}, "factorisations": {}}
+    solver = make_solver(cfg, problem, None)
+    if what == "monolithic":
+        t0 = time.perf_counter()
+        direct = solver._solver(False)  # the operator of the closed valve
+        out["factorisations"]["monolithic"] = {"seconds": time.perf_counter() - t0,
+                                               "dofs": direct.A.getSize()[0], **_mumps_stats(direct)}
+    else:
+        for name, sub in problem.subsolvers.items():
+            t0 = time.perf_counter()
+            direct = sub.factorize()
+            out["factorisations"][name] = {"seconds": time.perf_counter() - t0,
+                                           "dofs": direct.A.getSize()[0], **_mumps_stats(direct)}
+    out["rss_factorised_GiB"] = comm.allreduce(_rss_gib(), MPI.MAX)
+    times = steps_of(cfg)[: steps + 1]
+    out["steps"] = []
+    for k, t in enumerate(times):
+        t0 = time.perf_counter()
+        report = solver.step(k, t)
+        problem.advance(t)
+        out["steps"].append({"step": k, "seconds": time.perf_counter() - t0,
+                             "iterations": report.iterations,
+                             "rss_GiB": comm.allreduce(_rss_gib(), MPI.MAX)})
+        if comm.rank == 0:
+            print(f"  {what} r{refinement} step {k}: {out['steps'][-1]['seconds']:.2f} s, "
+                  f"{report.iterations} iterations", file=sys.stderr, flush=True)
+    out["rss_peak_GiB"] = comm.allreduce(_rss_gib(), MPI.MAX)
+    return out
+
+
+def summarise(results: list[dict]) -> list[dict]:
+    rows = []
+    for r in results:
+        f = r["factorisations"]
+        later = r["steps"][1:] or r["steps"]
+        row = {"refinement": r["refinement"], "solver": r["solver"], "processes": r["processes"],
+               "cells": r["cells"], "dofs": sum(v["dofs"] for v in f.values()),
+               "factorisation_sum_s": sum(v["seconds"] for v in f.values()),
+               "factorisation_max_s": max(v["seconds"] for v in f.values()),
+               "mumps_used_sum_MB": sum(v["used_sum_MB"] for v in f.values()),
+               "mumps_used_max_MB": max(v["used_sum_MB"] for v in f.values()),
+               "mumps_est_sum_MB": sum(v["est_sum_MB"] for v in f.values()),
+               "rss_build_GiB": r["rss_build_GiB"], "rss_factorised_GiB": r["rss_factorised_GiB"],
+               "rss_peak_GiB": r["rss_peak_GiB"],
+               "first_step_s": r["steps"][0]["seconds"] if r["steps"] else float("nan"),
+               "first_step_iterations": r["steps"][0]["iterations"] if r["steps"] else 0,
+               "later_step_s": sum(s["seconds"] for s in later) / max(len(later), 1),
+               "later_step_iterations": sum(s["iterations"] for s in later) / max(len(later), 1)}
+        row["per_subsolver"] = "; ".join(
+            f"{n}: {v['dofs']} dofs {v['seconds']:.1f} s {v['used_sum_MB']} MB"
+            for n, v in f.items())
+        rows.append(row)
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--refinements", type=int, nargs="*", default=[-2])
+    ap.add_argument("--solvers", nargs="*", default=["monolithic", "partitioned"],
+                    choices=("monolithic", "partitioned"))
+    ap.add_argument("--steps", type=int, default=2, help="steps timed after the first")
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--output", default="results/benchmarks/partitioning_3d")
+    ap.add_argument("--child", choices=("monolithic", "partitioned"), help=argparse.SUPPRESS)
+    ap.add_argument("--refinement", type=int, default=-2, help=argparse.SUPPRESS)
+    ap.add_argument("--json", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        res = child(args.child, args.refinement, args.steps, args.overrides)
+        from mpi4py import MPI
+        if MPI.COMM_WORLD.rank == 0:
+            text = json.dumps(res, indent=1)
+            if args.json:
+                Path(args.json).write_text(text)
+            print(text)
+        return
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    results = []
+    for r in args.refinements:
+        for what in args.solvers:
+            path = out / f"r{r}-{what}.json"
+            cmd = [sys.executable, __file__, "--child", what, "--refinement", str(r),
+                   "--steps", str(args.steps), "--json", str(path)]
+            for o in args.overrides:
+                cmd += ["--set", o]
+            print(f"running: {' '.join(cmd)}", flush=True)
+            p = subprocess.run(cmd, stdout=subprocess.DEVNULL)
+            if p.returncode != 0:
+                print(f"  failed (exit {p.returncode}): refinement {r}, {what}", flush=True)
+                continue
+            results.append(json.loads(path.read_text()))
+            # written as it goes: a later out-of-memory run keeps the earlier rows
+            from partitioned.verify import write_table
+            rows = summarise(results)
+            write_table(rows, out / "partitioning_3d")
+    rows = summarise(results)
+    for row in rows:
+        print(json.dumps(row))
+    by = {(row["refinement"], row["solver"]): row for row in rows}
+    for r in args.refinements:
+        m, p = by.get((r, "monolithic")), by.get((r, "partitioned"))
+        if m and p:
+            print(f"refinement {r}: peak RSS partitioned/monolithic {p['rss_peak_GiB'] / m['rss_peak_GiB']:.2f}, "
+                  f"MUMPS memory sum/monolithic {p['mumps_used_sum_MB'] / m['mumps_used_sum_MB']:.2f}, "
+                  f"max/monolithic {p['mumps_used_max_MB'] / m['mumps_used_sum_MB']:.2f}; factorisation "
+                  f"sum/monolithic {p['factorisation_sum_s'] / m['factorisation_sum_s']:.2f}, "
+                  f"max/monolithic {p['factorisation_max_s'] / m['factorisation_sum_s']:.2f}")
+    print(f"written: {out}/partitioning_3d.csv, partitioning_3d.md, r*-*.json")
+
+
+if __name__ == "__main__":
+    main()
