@@ -53,33 +53,37 @@ def child(what: str, refinement: int, steps: int, overrides: list[str]) -> dict:
     comm = MPI.COMM_WORLD
     cfg = load_config(str(CONFIG), [f"geometry.refinement={refinement}", f"solver.kind={what}",
                                     "output.field_interval=0"] + overrides)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     bundle = build_mesh_of(cfg)
     problem = build_problem(cfg, Scene.from_config(cfg), bundle)
     out = {"solver": what, "refinement": refinement, "processes": comm.size,
            "cells": bundle.mesh.topology.index_map(3).size_global,
-           "build_s": time.perf_counter() - t0, "rss_build_GiB": comm.allreduce(_rss_gib(), MPI.MAX),
+           "build_s": time.perf_counter() - t0, "build_cpu_s": time.process_time() - c0,
+           "rss_build_GiB": comm.allreduce(_rss_gib(), MPI.MAX),
            "dofs": {n: s.A.getSize()[0] for n, s in problem.subsolvers.items()}, "factorisations": {}}
     solver = make_solver(cfg, problem, None)
     if what == "monolithic":
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         direct = solver._solver(False)  # the operator of the closed valve
         out["factorisations"]["monolithic"] = {"seconds": time.perf_counter() - t0,
+                                               "cpu_s": time.process_time() - c0,
                                                "dofs": direct.A.getSize()[0], **_mumps_stats(direct)}
     else:
         for name, sub in problem.subsolvers.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             direct = sub.factorize()
             out["factorisations"][name] = {"seconds": time.perf_counter() - t0,
+                                           "cpu_s": time.process_time() - c0,
                                            "dofs": direct.A.getSize()[0], **_mumps_stats(direct)}
     out["rss_factorised_GiB"] = comm.allreduce(_rss_gib(), MPI.MAX)
     times = steps_of(cfg)[: steps + 1]
     out["steps"] = []
     for k, t in enumerate(times):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         report = solver.step(k, t)
         problem.advance(t)
         out["steps"].append({"step": k, "seconds": time.perf_counter() - t0,
+                             "cpu_s": time.process_time() - c0,
                              "iterations": report.iterations,
                              "rss_GiB": comm.allreduce(_rss_gib(), MPI.MAX)})
         if comm.rank == 0:
@@ -98,6 +102,8 @@ def summarise(results: list[dict]) -> list[dict]:
                "cells": r["cells"], "dofs": sum(v["dofs"] for v in f.values()),
                "factorisation_sum_s": sum(v["seconds"] for v in f.values()),
                "factorisation_max_s": max(v["seconds"] for v in f.values()),
+               "factorisation_cpu_sum_s": sum(v.get("cpu_s", float("nan")) for v in f.values()),
+               "factorisation_cpu_max_s": max(v.get("cpu_s", float("nan")) for v in f.values()),
                "mumps_used_sum_MB": sum(v["used_sum_MB"] for v in f.values()),
                "mumps_used_max_MB": max(v["used_sum_MB"] for v in f.values()),
                "mumps_est_sum_MB": sum(v["est_sum_MB"] for v in f.values()),
@@ -105,7 +111,9 @@ def summarise(results: list[dict]) -> list[dict]:
                "rss_peak_GiB": r["rss_peak_GiB"],
                "first_step_s": r["steps"][0]["seconds"] if r["steps"] else float("nan"),
                "first_step_iterations": r["steps"][0]["iterations"] if r["steps"] else 0,
+               "first_step_cpu_s": r["steps"][0].get("cpu_s", float("nan")) if r["steps"] else float("nan"),
                "later_step_s": sum(s["seconds"] for s in later) / max(len(later), 1),
+               "later_step_cpu_s": sum(s.get("cpu_s", float("nan")) for s in later) / max(len(later), 1),
                "later_step_iterations": sum(s["iterations"] for s in later) / max(len(later), 1)}
         row["per_subsolver"] = "; ".join(
             f"{n}: {v['dofs']} dofs {v['seconds']:.1f} s {v['used_sum_MB']} MB"

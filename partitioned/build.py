@@ -42,6 +42,7 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
             "absorption": phys["absorption_valve"],
             "sigma": phys["poroelastic"],   # rigid tissue: Sigma is a no-slip wall
             "dura": phys["dura"],           # rigid dura: Gamma^d is a no-slip wall
+            "axial_direction": 2 if mode == "3d" else 1,  # generators: the cranio-caudal axis
         }, petsc_options=petsc)
     if phys["poroelastic"]:
         from subsolvers.poroelastic import PoroelasticSolver
