@@ -43,6 +43,28 @@ def compare(ref: dict, runs: dict[str, dict]) -> list[dict]:
     return rows
 
 
+PLOTTED = ("fluid.flow_rate_foramen_magnum", "poroelastic.icp", "fluid.flow_rate_level_C2",
+           "fluid.flow_rate_level_T10", "dura.volume_change", "poroelastic.tissue_volume_change")
+
+
+def plot(ref: dict, runs: dict[str, dict], png: Path, ref_name: str):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    qs = [q for q in PLOTTED if q in ref and all(q in r for r in runs.values())]
+    fig, axes = plt.subplots(len(qs), 1, figsize=(7, 2.2 * len(qs)), sharex=True)
+    for ax, q in zip(np.atleast_1d(axes), qs):
+        ax.plot(ref["time"], ref[q], "k-", label=ref_name)
+        for name, r in runs.items():
+            ax.plot(r["time"], r[q], label=name)
+        ax.set_ylabel(q.split(".", 1)[1], fontsize=8)
+    np.atleast_1d(axes)[0].legend(fontsize=8)
+    np.atleast_1d(axes)[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("reference")
@@ -61,7 +83,8 @@ def main():
             f"{row[n + '_swing']:14.4e} {row[n + '_diff']:7.3f}" for n in names))
     stem = Path(args.output) if args.output else Path(args.runs[0]).parent / "vs_reference"
     write_table(rows, stem)
-    print(f"written: {stem}.csv, {stem}.md")
+    plot(read(args.reference), runs, stem.with_suffix(".png"), "reference")
+    print(f"written: {stem}.csv, {stem}.md, {stem}.png")
 
 
 if __name__ == "__main__":
