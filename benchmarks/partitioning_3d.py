@@ -10,7 +10,7 @@ the in-core factorisation after analysis, max/sum over processes),
 INFOG(21)/(22) (MB effectively used during factorisation, max/sum) and
 RINFOG(3) (flops of the elimination).
 
-    .venv-py3.11/bin/python benchmarks/partitioning_3d.py [--refinements -2 -1] [--steps 2]
+    .venv-py3.11/bin/python benchmarks/partitioning_3d.py [--refinements -2] [--steps 2] [--analysis -2 -1]
     mpirun -n 2 .venv-py3.11/bin/python benchmarks/partitioning_3d.py --child monolithic --refinement -2
 
 ``--steps`` counts the steps timed after the first one (which holds the
@@ -42,6 +42,63 @@ def _mumps_stats(direct_solver) -> dict:
     return {"est_max_MB": F.getMumpsInfog(16), "est_sum_MB": F.getMumpsInfog(17),
             "used_max_MB": F.getMumpsInfog(21), "used_sum_MB": F.getMumpsInfog(22),
             "flops": F.getMumpsRinfog(3)}
+
+
+def _analyse(A, prefix: str) -> dict:
+    """MUMPS's analysis alone: its estimates INFOG(16)/(17) [MB] and RINFOG(1)
+    (flops) for factorising A, without the factorisation. ICNTL(23) = 1 MB
+    makes the numerical factorisation refuse at once (INFOG(1) = -19) after
+    the analysis has filled in the estimates."""
+    from petsc4py import PETSc
+    opts = PETSc.Options()
+    keys = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps",
+            "mat_mumps_icntl_23": 1}
+    for k, v in keys.items():
+        opts[prefix + k] = v
+    ksp = PETSc.KSP().create(A.getComm())
+    ksp.setOptionsPrefix(prefix)
+    ksp.setOperators(A)
+    ksp.setFromOptions()
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        ksp.setUp()
+    except PETSc.Error:
+        pass  # the refused factorisation
+    F = ksp.getPC().getFactorMatrix()
+    out = {"seconds": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
+           "dofs": A.getSize()[0], "infog1": F.getMumpsInfog(1),
+           "est_max_MB": F.getMumpsInfog(16), "est_sum_MB": F.getMumpsInfog(17),
+           "est_flops": F.getMumpsRinfog(1)}
+    ksp.destroy()
+    for k in keys:
+        opts.delValue(prefix + k)
+    return out
+
+
+def analysis_child(refinement: int, overrides: list[str]) -> dict:
+    """Estimates only (for refinements whose factorisations do not fit)."""
+    from mpi4py import MPI
+    from partitioned.build import build_mesh_of, build_problem
+    from partitioned.config import load_config
+    from partitioned.coupled import MonolithicSolver
+    from partitioned.scene import Scene
+    comm = MPI.COMM_WORLD
+    cfg = load_config(str(CONFIG), [f"geometry.refinement={refinement}", "output.field_interval=0"] + overrides)
+    t0, c0 = time.perf_counter(), time.process_time()
+    bundle = build_mesh_of(cfg)
+    problem = build_problem(cfg, Scene.from_config(cfg), bundle)
+    out = {"solver": "analysis", "refinement": refinement, "processes": comm.size,
+           "cells": bundle.mesh.topology.index_map(3).size_global,
+           "build_s": time.perf_counter() - t0, "build_cpu_s": time.process_time() - c0,
+           "rss_build_GiB": comm.allreduce(_rss_gib(), MPI.MAX), "estimates": {}}
+    for name, sub in problem.subsolvers.items():
+        out["estimates"][name] = _analyse(sub.A, f"analysis_{name}_")
+        if comm.rank == 0:
+            print(f"  r{refinement} {name}: {out['estimates'][name]}", file=sys.stderr, flush=True)
+    A = MonolithicSolver(problem)._operator(False)
+    out["estimates"]["monolithic"] = _analyse(A, "analysis_monolithic_")
+    out["rss_peak_GiB"] = comm.allreduce(_rss_gib(), MPI.MAX)
+    return out
 
 
 def child(what: str, refinement: int, steps: int, overrides: list[str]) -> dict:
@@ -130,12 +187,17 @@ def main():
     ap.add_argument("--steps", type=int, default=2, help="steps timed after the first")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--output", default="results/benchmarks/partitioning_3d")
-    ap.add_argument("--child", choices=("monolithic", "partitioned"), help=argparse.SUPPRESS)
+    ap.add_argument("--analysis", type=int, nargs="*", default=[], metavar="REFINEMENT",
+                    help="MUMPS analysis only (memory/flop estimates) at these refinements")
+    ap.add_argument("--child", choices=("monolithic", "partitioned", "analysis"), help=argparse.SUPPRESS)
     ap.add_argument("--refinement", type=int, default=-2, help=argparse.SUPPRESS)
     ap.add_argument("--json", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        res = child(args.child, args.refinement, args.steps, args.overrides)
+        if args.child == "analysis":
+            res = analysis_child(args.refinement, args.overrides)
+        else:
+            res = child(args.child, args.refinement, args.steps, args.overrides)
         from mpi4py import MPI
         if MPI.COMM_WORLD.rank == 0:
             text = json.dumps(res, indent=1)
@@ -145,28 +207,31 @@ def main():
         return
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
-    results = []
-    for r in args.refinements:
-        for what in args.solvers:
-            path = out / f"r{r}-{what}.json"
-            cmd = [sys.executable, __file__, "--child", what, "--refinement", str(r),
-                   "--steps", str(args.steps), "--json", str(path)]
-            for o in args.overrides:
-                cmd += ["--set", o]
-            print(f"running: {' '.join(cmd)}", flush=True)
-            p = subprocess.run(cmd, stdout=subprocess.DEVNULL)
-            if p.returncode != 0:
-                print(f"  failed (exit {p.returncode}): refinement {r}, {what}", flush=True)
-                continue
-            results.append(json.loads(path.read_text()))
-            # written as it goes: a later out-of-memory run keeps the earlier rows
-            from partitioned.verify import write_table
-            rows = summarise(results)
-            write_table(rows, out / "partitioning_3d")
-    rows = summarise(results)
-    for row in rows:
+    from partitioned.verify import write_table
+    jobs = [(r, w) for r in args.refinements for w in args.solvers] + [(r, "analysis") for r in args.analysis]
+    results, estimates = [], []
+    for r, what in jobs:
+        path = out / f"r{r}-{what}.json"
+        cmd = [sys.executable, __file__, "--child", what, "--refinement", str(r),
+               "--steps", str(args.steps), "--json", str(path)]
+        for o in args.overrides:
+            cmd += ["--set", o]
+        print(f"running: {' '.join(cmd)}", flush=True)
+        p = subprocess.run(cmd, stdout=subprocess.DEVNULL)
+        if p.returncode != 0:
+            print(f"  failed (exit {p.returncode}): refinement {r}, {what}", flush=True)
+            continue
+        res = json.loads(path.read_text())
+        # written as it goes: a later out-of-memory run keeps the earlier rows
+        if what == "analysis":
+            estimates += [{"refinement": r, "solver": n, **e} for n, e in res["estimates"].items()]
+            write_table(estimates, out / "analysis")
+        else:
+            results.append(res)
+            write_table(summarise(results), out / "partitioning_3d")
+    for row in summarise(results) + estimates:
         print(json.dumps(row))
-    by = {(row["refinement"], row["solver"]): row for row in rows}
+    by = {(row["refinement"], row["solver"]): row for row in summarise(results)}
     for r in args.refinements:
         m, p = by.get((r, "monolithic")), by.get((r, "partitioned"))
         if m and p:
@@ -175,7 +240,15 @@ def main():
                   f"max/monolithic {p['mumps_used_max_MB'] / m['mumps_used_sum_MB']:.2f}; factorisation "
                   f"sum/monolithic {p['factorisation_sum_s'] / m['factorisation_sum_s']:.2f}, "
                   f"max/monolithic {p['factorisation_max_s'] / m['factorisation_sum_s']:.2f}")
-    print(f"written: {out}/partitioning_3d.csv, partitioning_3d.md, r*-*.json")
+    for r in args.analysis:
+        e = {row["solver"]: row for row in estimates if row["refinement"] == r}
+        if "monolithic" in e:
+            subs = [v for n, v in e.items() if n != "monolithic"]
+            print(f"refinement {r} (MUMPS estimates): monolithic {e['monolithic']['est_sum_MB']} MB, "
+                  f"subsolvers sum {sum(v['est_sum_MB'] for v in subs)} MB, max "
+                  f"{max(v['est_sum_MB'] for v in subs)} MB; flops monolithic "
+                  f"{e['monolithic']['est_flops']:.3e}, subsolvers sum {sum(v['est_flops'] for v in subs):.3e}")
+    print(f"written: {out}/partitioning_3d.csv/.md, analysis.csv/.md, r*-*.json")
 
 
 if __name__ == "__main__":
