@@ -1,6 +1,8 @@
 """The 3D CNS mesh: gmsh -> DOLFINx handover and the revolved volumes."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -15,6 +17,7 @@ from partitioned.geometry import (build_mesh, default_dimensions, extract_dura, 
 from partitioned.geometry import build as gbuild  # noqa: E402
 
 pytestmark = pytest.mark.fem
+ROOT = Path(__file__).resolve().parent.parent
 AXI_REF = 0  # axisymmetric reference: within 0.1 % of refinement 1 on every region
 
 
@@ -160,3 +163,26 @@ def test_cns_3d_refinement_minus_one(cns3d, axi_report, cache):
     for k, v in coarse.items():
         if abs(v) > 5e-3:
             assert abs(fine[k]) < 0.5 * abs(v), (k, v, fine[k])
+
+
+@pytest.mark.slow
+def test_cns_3d_flow_rates_along_the_axis(cns3d):
+    """The fluid's flow rates through the cross-sections are along x[2], the
+    3D generators' cranio-caudal axis: u = e_z gives each cross-section's
+    area (P2 holds the constant exactly; 1e-10 covers the quadrature sums),
+    a velocity along x[1] gives 0 (they used to be along x[1]: ~0 in 3D)."""
+    from partitioned.build import build_problem
+    from partitioned.config import load_config
+    from partitioned.scene import Scene
+    cfg = load_config(str(ROOT / "configs" / "cns_3d.toml"),
+                      ["physics.dura=false"])  # no dura: less to assemble
+    fluid = build_problem(cfg, Scene.from_config(cfg), cns3d).subsolvers["fluid"]
+    areas = mesh_report(cns3d)["facets"]
+    for axis, expect in ((2, 1.0), (1, 0.0)):
+        fluid.solution.sub(0).interpolate(
+            lambda x, a=axis: np.vstack([np.full(x.shape[1], float(k == a)) for k in range(3)]))
+        fluid.solution.x.scatter_forward()
+        q = fluid.quantities()
+        for name in ("foramen_magnum", "level_C2", "level_T10"):
+            assert abs(q[f"flow_rate_{name}"] - expect * areas[name]["measure"]) \
+                <= 1e-10 * areas[name]["measure"], (axis, name, q[f"flow_rate_{name}"])
