@@ -38,6 +38,8 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
         subs["fluid"] = FluidSolver(sub, mode, params, dt, terms={
             "traction": traction,
             "trabecular_resistance": phys["trabecular_resistance"],
+            "trabecular_regions": ("cranial_sas", "cisterns") if phys["trabecular_cisterns"]
+                                  else ("cranial_sas",),
             "injection": phys["injection"],
             "absorption": phys["absorption_valve"],
             "sigma": phys["poroelastic"],   # rigid tissue: Sigma is a no-slip wall
@@ -53,7 +55,9 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
         present = {n for n in T.FACET if tag_present(bundle.facet_tags, T.FACET[n])}
         clamped = [n for n in ("cord_cranial_end", "porous_outer") if n in present]
         terms = {"blood_inflow": phys["blood_inflow"], "winkler_supports": phys["winkler_supports"],
-                 "clamped": clamped}
+                 "winkler_direction": {"sigma_brain_stem": phys["winkler_brain_stem"],
+                                       "sigma_spinal": phys["winkler_spinal"]},
+                 "clamped": clamped, "axial_direction": 2 if mode == "3d" else 1}
         if not phys["fluid"]:  # tissue only: CSF at rest pressure on Sigma
             terms["drained"] = [n for n in SIGMA_NAMES if n in present]
         subs["poroelastic"] = PoroelasticSolver(sub, mode, params, dt, terms=terms,
@@ -67,9 +71,11 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
         subs["dura"] = DuraSolver(sub, mode, params, dt, held=held, petsc_options=petsc)
     valve = None
     if phys["absorption_valve"]:
-        threshold = params["absorption_threshold"]  # absolute [Pa]; nan: measured
+        # absolute [Pa], the scale of the fluid's absorption_pressure output (it adds
+        # p_0); nan: measured
+        threshold = params["absorption_threshold"]
         valve = AbsorptionValve(params["absorption_coefficient"],
-                                None if math.isnan(threshold) else threshold - params["rest_pressure"],
+                                None if math.isnan(threshold) else threshold,
                                 measure_until=params["injection_start"],
                                 period=cfg["time"]["cycle_period"])
     return CoupledProblem(subs, valve)

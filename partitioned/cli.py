@@ -5,7 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from partitioned.config import ConfigError, load_config
+from partitioned.config import ConfigError, check_initial_state, load_config
 from partitioned.scene import Scene
 
 
@@ -63,9 +63,16 @@ def cmd_run(args) -> int:
         cfg["output"]["directory"] = str(args.resume)
     outdir = Path(cfg["output"]["directory"])
     timeloop.check_output_directory(outdir)   # before any meshing
+    check_initial_state(cfg)
     if MPI.COMM_WORLD.rank == 0:
         print(scene.describe())
     bundle = _mesh(cfg, outdir / "mesh")
+    if cfg["protocol"]["kind"] != "none":   # the seed's study (partitioned/physiology.py)
+        if args.resume is not None:
+            raise ConfigError("--resume continues time-loop runs; a protocol run restarts "
+                              "(the injections start from the physiological checkpoint)")
+        from partitioned import physiology
+        return physiology.run(cfg, scene, bundle)
     return timeloop.run(cfg, scene, bundle, resume=args.resume is not None)
 
 
@@ -134,7 +141,7 @@ def main(argv=None) -> int:
     except ConfigError as exc:
         print(f"partitioned: configuration error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:  # the summary already says where; no traceback
+    except KeyboardInterrupt:  # also SIGTERM (timeloop.Terminated); the summary says where
         print("partitioned: interrupted (summary.md says at which step; --resume DIR continues)",
               file=sys.stderr)
         return 130

@@ -38,6 +38,22 @@ from partitioned.outputs import (FieldWriter, QuantityRecorder, plot_quantities,
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (a batch system's or mpirun's stop) during the time loop."""
+
+
+def _raise_on_sigterm():
+    """SIGTERM ends the loop like Ctrl-C, so the summary says where; returns
+    a function that puts the previous handler back."""
+    def handler(signum, frame):
+        raise Terminated()
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: leave signals alone
+        return lambda: None
+    return lambda: signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+
+
 class OutputError(RuntimeError):
     """Results cannot be written (unwritable directory, disk full); the
     message names the path and what to do."""
@@ -71,6 +87,8 @@ def make_solver(cfg: dict, problem, outdir: Path | None, truncate_after_step: in
     if cfg["solver"]["kind"] == "monolithic":
         return MonolithicSolver(problem, cfg["solver"]["petsc_options"])
     log = outdir / "coupling.csv" if outdir is not None else None
+    from partitioned.robin import configure_transmission
+    configure_transmission(problem, cfg)  # what the fluid receives (DN or Robin)
     return PartitionedSolver(problem, make_scheme_factory(cfg, log, truncate_after_step))
 
 
@@ -173,8 +191,8 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
     ``resume``: continue the run in ``output.directory`` from its last
     checkpoint (subsolvers, coupler and valve state; outputs of steps after
     it are dropped and recomputed): the result equals an uninterrupted run's
-    bit for bit. Only ``time.end_time``/``time.cycles`` and ``output.*`` may
-    differ from the checkpointed run's config (:class:`CheckpointError`
+    bit for bit. Only ``time.end_time``/``time.cycles`` and the output
+    directory and intervals may differ from the checkpointed run's config (:class:`CheckpointError`
     names any other difference). ``initial_state``: a run directory whose
     checkpoint (any scene on the same mesh and dt) gives every subsolver's
     initial state; time, coupler and valve start from this config.
@@ -244,6 +262,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
     bar = _progress(len(times), first, progress and comm.rank == 0)
     status, t_loop, last_checkpoint = "completed", _time.perf_counter(), first if resume else None
     recorded = first  # steps whose row is in quantities.csv
+    ended = None      # (how, detail) when the loop ends early
 
     def save_checkpoint(done, t):
         nonlocal last_checkpoint
@@ -251,6 +270,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
                   {"iterations": iterations, "participant_time": participant_time})
         last_checkpoint = done
 
+    restore_sigterm = _raise_on_sigterm()
     try:
         for k in range(first, len(times)):
             t = times[k]
@@ -278,34 +298,41 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
             if stop:
                 status = f"stopped by on_step after step {done} (t = {t!r} s)"
                 break
-    except KeyboardInterrupt:
-        status = f"interrupted at step {recorded}"
+    except KeyboardInterrupt as exc:
+        ended = ("terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted", "")
         raise
     except OutputError as exc:
-        status = f"failed at step {recorded}: {exc}"
+        ended = ("failed", f": {exc}")
         raise
     except Exception as exc:  # keep what is on disk, say what happened, re-raise
-        status = f"failed at step {recorded}: {type(exc).__name__}: {exc}"
+        ended = ("failed", f": {type(exc).__name__}: {exc}")
         raise
     finally:
+        restore_sigterm()
         close_error = None
         for close in (bar.close, recorder.close, fields.close):
             try:  # must not hide the error that ended the run
                 close()
             except OSError as exc:
                 close_error = close_error or exc
-        if close_error is not None and not status.startswith(("failed", "interrupted")):
-            status = f"failed at step {recorded}: write failed closing the outputs: {close_error}"
+        if comm.rank == 0 and recorder.opened and recorder.path.is_file():
+            with open(recorder.path) as f:  # the rows on disk are the truth (a signal
+                recorded = max(sum(1 for _ in f) - 1, 0)  # may fall between write and count)
+        if ended is None and close_error is not None:
+            ended = ("failed", f": write failed closing the outputs: {close_error}")
+        if ended is not None:
+            status = f"{ended[0]} at step {recorded}{ended[1]}"
         if status != "completed" and not status.startswith("stopped"):
             status += (f"; resume with `partitioned run --resume {outdir}` (checkpoint at step "
                        f"{last_checkpoint})" if last_checkpoint is not None
                        else "; no checkpoint was written yet")
         attempts[-1]["status"] = status
+        done_its = iterations[:recorded]  # without a step interrupted before its row
         if comm.rank == 0:
             info.update({"status": status, "steps done": recorded,
                          "time loop [s]": _time.perf_counter() - t_loop,
-                         "mean iterations per step": (sum(iterations) / len(iterations)) if iterations else math.nan,
-                         "max iterations per step": max(iterations) if iterations else 0,
+                         "mean iterations per step": (sum(done_its) / len(done_its)) if done_its else math.nan,
+                         "max iterations per step": max(done_its) if done_its else 0,
                          "last checkpoint": (f"step {last_checkpoint} ({ckpt.MANIFEST})"
                                              if last_checkpoint is not None else "none")})
             if participant_time:

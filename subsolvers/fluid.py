@@ -92,6 +92,9 @@ class FluidSolver(Subsolver):
 
         * ``trabecular_resistance`` (alias ``brinkman``) [present cranial_sas /
           absorption cells] - needs rigid_wall facets for n^c;
+        * ``trabecular_regions`` [("cranial_sas",)]: the regions (names of
+          ``partitioned.tags.REGIONS``) where the Brinkman drag and n^c live;
+          add "cisterns" for the seed's trabecular SAS throughout;
         * ``injection`` [present injection cells]; ``absorption`` [present
           absorption cells] (0D input ``absorption_rate``);
         * ``sigma`` [present sigma_* facets]: True couples to the porous
@@ -159,10 +162,11 @@ class FluidSolver(Subsolver):
         }
         self.traction_functions: dict[str, Callable[[float], float]] = dict(terms.get("traction", {}))
         self.axial = int(terms.get("axial_direction", 1))
+        self.trabecular_regions = tuple(terms.get("trabecular_regions", ("cranial_sas",)))
         verification = terms.get("verification_forcing")
         known = {"trabecular_resistance", "injection", "absorption", "sigma", "dura",
                  "open_parallel_flow", "pin_pressure", "traction", "axial_direction",
-                 "verification_forcing"}
+                 "verification_forcing", "trabecular_regions"}
         unknown = set(terms) - known
         if unknown:
             raise ValueError(f"fluid: unknown terms {sorted(unknown)}; known: {sorted(known)}")
@@ -271,7 +275,7 @@ class FluidSolver(Subsolver):
             self.n_c = self._trabecular_direction()
             Rt = mu * ((1.0 / kl) * c.normal_projector(self.n_c)
                        + (1.0 / kt) * c.tangent_projector(self.n_c))
-            cranial = self._present_cells("cranial_sas")
+            cranial = tuple(v for reg in self.trabecular_regions for v in self._present_cells(reg))
             a = a + ufl.inner(ufl.dot(Rt, u3), v3) * r * dx(cranial)
         n = ufl.FacetNormal(mesh)
         self._n = n
@@ -397,8 +401,14 @@ class FluidSolver(Subsolver):
             pm = assemble_vector((1.0 / area) * (q('+') * r * dS(tag) + q * r * ds(tag)))
             self._qoi_vectors[f"flow_rate_{name}"] = (flux, 0.0)
             self._qoi_vectors[f"mean_pressure_{name}"] = (pm, self.params["rest_pressure"])
-        if self._absorption_O is not None:
-            self._qoi_vectors["mean_pressure_absorption"] = (self._absorption_O,
+        absorption_mean = self._absorption_O
+        if absorption_mean is None and has_cell("absorption"):
+            # without the valve too: its threshold is measured in the physiological run
+            absp = self._present_cells("absorption")
+            absorption_mean = assemble_vector(q * r * dx(absp))
+            absorption_mean.scale(self.c.revolution / self._volume(dx(absp)))
+        if absorption_mean is not None:
+            self._qoi_vectors["mean_pressure_absorption"] = (absorption_mean,
                                                              self.params["rest_pressure"])
         self.fluid_volume = self._volume(dx)
 
@@ -511,7 +521,8 @@ class FluidSolver(Subsolver):
         nc = dolfinx.fem.Function(Vc, name="trabecular_direction")
         n_owned_cells = mesh.topology.index_map(tdim).size_local
         region = np.concatenate([self.cell_tags.indices[self.cell_tags.values == val]
-                                 for val in T.cell_values("cranial_sas")]).astype(np.int32)
+                                 for reg in self.trabecular_regions
+                                 for val in T.cell_values(reg)]).astype(np.int32)
         region = region[region < n_owned_cells]
         direction = np.zeros((region.size, gdim))
         if region.size:
@@ -600,6 +611,110 @@ class FluidSolver(Subsolver):
     def checkpoint_functions(self) -> dict:
         """The previous-step state (u_n, p_n) (format and loading: base)."""
         return {"previous": self.previous}
+
+    # ------------------------------------------------ Robin transmission
+    def robin_rows(self, alpha_sigma: float | None = None,
+                   alpha_dura: float | None = None) -> "FluidRobinRows":
+        """This fluid's rows under Robin transmission on Sigma (weight
+        ``alpha_sigma``) and/or Gamma^d (``alpha_dura``) [Pa s/m]; None keeps
+        that interface Dirichlet-Neumann. See :class:`FluidRobinRows`."""
+        return FluidRobinRows(self, alpha_sigma, alpha_dura)
+
+
+class FluidRobinRows(Subsolver):
+    """The fluid's rows of a partitioned solve with Robin transmission.
+
+    A view of a :class:`FluidSolver` (same space, solution, previous state,
+    outputs and right-hand side) with its own matrix and input blocks; the
+    fluid itself (used by the monolithic reference) is left unchanged.
+
+    * Sigma (weight a = ``alpha_sigma``): the normal traction condition
+      sigma^f n.n = -p^p becomes sigma^f n.n + a u.n = -p^p + a y.n, i.e.
+      ``A + a N`` with ``N = <(u.n)(v.n)>_Sigma`` and the input
+      ``robin_sigma_velocity`` y (aux P2 vector on Sigma, [m/s]) with
+      ``B = -a N P_Sigma``. Tangential rows (BJS) are unchanged.
+    * Gamma^d (weight a = ``alpha_dura``): the Dirichlet condition u = u^d
+      becomes the Robin condition sigma^f n + a u = R_k + a u^d, i.e. the
+      rows ``K + a M`` (K: the fluid rows without the Gamma^d condition,
+      M = <u, v>_{Gamma^d}), right-hand side ``b_full`` there, the input
+      ``dura_velocity`` with ``B = -a M P_d`` and the input
+      ``robin_dura_reaction`` R_k (the consistent reaction, aux P2 vector
+      on Gamma^d, [N or N/rad]) with ``B = -P_d``.
+
+    Both Robin data are this fluid's own outputs of the previous iterate
+    (``fluid_velocity``, ``dura_reaction``): where y equals the current
+    trace P_Sigma^T x the a-terms cancel exactly, and where R_k equals
+    E (K x - b_full) the Gamma^d rows give a M (u - u^d) = 0, so a fixed
+    point of the partitioned iteration is the monolithic solution of the
+    Dirichlet-Neumann blocks. Dirichlet dofs of other conditions (no-slip,
+    axis) are left out of N and M (rows and columns).
+    """
+
+    name = "fluid"
+
+    def __init__(self, fluid: FluidSolver, alpha_sigma: float | None, alpha_dura: float | None):
+        super().__init__(fluid.petsc_options)
+        if alpha_sigma is not None and "fluid_velocity" not in fluid.outputs:
+            raise ValueError("fluid: Robin transmission on Sigma needs the Sigma coupling")
+        if alpha_dura is not None and fluid.K is None:
+            raise ValueError("fluid: Robin transmission on Gamma^d needs the dura coupling")
+        for what, a in (("alpha_sigma", alpha_sigma), ("alpha_dura", alpha_dura)):
+            if a is not None and not (math.isfinite(a) and a > 0):
+                raise ValueError(f"fluid: Robin weight {what} = {a!r} Pa s/m must be finite and > 0")
+        self.fluid = f = fluid
+        self.alpha_sigma, self.alpha_dura = alpha_sigma, alpha_dura
+        self.W, self.comm, self.dt, self.mode = f.W, f.comm, f.dt, f.mode
+        self.solution, self.previous = f.solution, f.previous
+        self.outputs = f.outputs
+        self.inputs = dict(f.inputs)
+        c, n, r, ds = f.c, f._n, f.c.r, f._ds
+        u3, v3 = c.vector(ufl.TrialFunctions(f.W)[0]), c.vector(ufl.TestFunctions(f.W)[0])
+        n3 = c.vector(n)
+        start = f.A.getOwnershipRange()[0]
+        new = PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN
+        A = (f.K if alpha_dura is not None else f.A).copy()
+        if alpha_sigma is not None:
+            sig = tuple(T.FACET[s] for s in f.sigma_tags)
+            N = assemble_matrix(alpha_sigma * ufl.dot(u3, n3) * ufl.dot(v3, n3) * r * ds(sig))
+            N.zeroRowsColumns((f._rows_all + start).astype(np.int32), diag=0.0)
+            A.axpy(1.0, N, structure=new)
+            B = N.matMult(f.outputs["fluid_velocity"].O.copy().transpose())  # P_Sigma: W <- V_aux
+            B.scale(-1.0)
+            self.inputs["robin_sigma_velocity"] = CouplingInput(
+                "robin_sigma_velocity", f.V_aux, f.outputs["fluid_velocity"].dofs, B, "m/s")
+        if alpha_dura is not None:
+            P_d = f._E_dura.copy().transpose()   # W <- V_aux at the Gamma^d dofs
+            M = assemble_matrix(alpha_dura * ufl.inner(u3, v3) * r * ds(T.FACET["dura"]))
+            M.zeroRowsColumns((f._rows_other + start).astype(np.int32), diag=0.0)
+            A.axpy(1.0, M, structure=new)
+            B_u = M.matMult(P_d)
+            B_u.scale(-1.0)
+            dofs = f.inputs["dura_velocity"].dofs
+            self.inputs["dura_velocity"] = CouplingInput("dura_velocity", f.V_aux, dofs, B_u, "m/s")
+            P_d.scale(-1.0)
+            self.inputs["robin_dura_reaction"] = CouplingInput(
+                "robin_dura_reaction", f.V_aux, dofs, P_d, f.outputs["dura_reaction"].units)
+        self.A = A
+
+    def rhs(self, t: float):
+        """The fluid's b(t); under Robin on Gamma^d its Gamma^d rows are the
+        full rows b_full (the Dirichlet split zeroes them)."""
+        b = self.fluid.rhs(t)
+        if self.alpha_dura is not None:
+            rows = self.fluid._rows_dura
+            arr = b.getArray()
+            arr[rows] = self.fluid._b_full.getArray(readonly=True)[rows]
+            b.setArray(arr)
+        return b
+
+    def advance(self):
+        self.fluid.advance()
+
+    def quantities(self) -> dict:
+        return self.fluid.quantities()
+
+    def checkpoint_functions(self) -> dict:
+        return self.fluid.checkpoint_functions()
 
 
 def _unroll(block_dofs, bs):
