@@ -446,12 +446,16 @@ class IQNILS(BaseQNAcceleration):
 
 # ------------------------------------------------------------------ factory
 _KEYS = {"type", "omega", "max_omega", "reuse", "max_columns", "filter",
-         "filter_threshold", "scaling"}
+         "filter_threshold", "scaling", "jacobian", "block_size", "gmres_rtol",
+         "gmres_max_iterations", "max_recycled"}
 ALLOWED_KEYS = {
     "constant": {"type", "omega"},
     "aitken": {"type", "omega", "max_omega", "scaling"},
     "iqn-ils": {"type", "omega", "reuse", "max_columns", "filter", "filter_threshold",
                 "scaling"},
+    # interface-newton always scales "frozen" (a recycled Krylov basis must stay orthonormal)
+    "interface-newton": {"type", "jacobian", "block_size", "gmres_rtol", "gmres_max_iterations",
+                         "max_recycled"},
 }
 
 
@@ -474,6 +478,9 @@ def make_acceleration(cfg: dict) -> Acceleration:
     bad = sorted(set(cfg) - ALLOWED_KEYS[kind])
     if bad:
         raise ValueError(f"key(s) {bad} do not apply to acceleration type {kind!r}")
+    if kind == "interface-newton":
+        from .newton import InterfaceNewton
+        return InterfaceNewton(**{k: v for k, v in cfg.items() if k != "type"})
     if kind == "constant":
         return ConstantRelaxation(omega=cfg.get("omega", 1.0))
     if kind == "aitken":

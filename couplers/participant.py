@@ -34,6 +34,21 @@ class Participant:
         Optional ``f(step, time, converged)`` called once when the step's
         coupling iterations have ended (converged, or accepted at
         max-iterations in ``warn`` mode); e.g. to commit the solution.
+    homogeneous:
+        Optional ``homogeneous(data, at) -> dict``: the participant's
+        *linear part*, i.e. ``solve`` with every source and previous-step term
+        removed, applied to a block of directions: ``data[f]`` has shape
+        ``(local entries of f, m)`` (m directions at once, so a participant
+        can solve all of them in one multi-right-hand-side call), and the
+        result must have the same layout per written field. ``at`` holds the
+        data of the current iterate (``{field: array}``): a piecewise-linear
+        participant (a valve) linearises there; a linear one ignores it. With
+        it the coupler can apply the interface Jacobian exactly (no finite
+        differences); see :mod:`couplers.newton`. It must not change state.
+    linearization_key:
+        Optional ``f(at) -> hashable``: which linear piece applies at the
+        iterate ``at`` (e.g. valve open/closed); None for a linear
+        participant. A coupler that stores a Jacobian keeps one per key.
     """
 
     name: str
@@ -42,6 +57,8 @@ class Participant:
     solve: Callable
     on_step_begin: Optional[Callable] = None
     on_step_end: Optional[Callable] = None
+    homogeneous: Optional[Callable] = None
+    linearization_key: Optional[Callable] = None
 
     def __post_init__(self):
         self.reads = list(self.reads)
@@ -62,3 +79,22 @@ class Participant:
             raise ValueError(f"participant {self.name!r} returned fields {sorted(out)}; "
                              f"declared writes {self.writes}")
         return {f: np.array(out[f], dtype=np.float64) for f in self.writes}
+
+    def apply_homogeneous(self, data: dict, at: dict) -> dict:
+        """:attr:`homogeneous` on a block of directions (arrays ``(n_f, m)``),
+        with the same checks as a call."""
+        if self.homogeneous is None:
+            raise TypeError(f"participant {self.name!r} has no homogeneous (linear) pass")
+        m = next(iter(data.values())).shape[1] if data else 0
+        out = self.homogeneous({f: data[f] for f in self.reads}, at)
+        missing = [f for f in self.writes if f not in out]
+        if missing:
+            raise ValueError(f"participant {self.name!r}: homogeneous pass lacks {missing}")
+        res = {}
+        for f in self.writes:
+            a = np.asarray(out[f], dtype=np.float64)
+            if a.ndim != 2 or (m and a.shape[1] != m):
+                raise ValueError(f"participant {self.name!r}: homogeneous pass returned "
+                                 f"{f!r} of shape {a.shape}, expected (n, {m})")
+            res[f] = a
+        return res

@@ -40,6 +40,12 @@ class StepReport:
     quasi-Newton columns in the update made after each iteration (0 for the
     last, converged one, where no update is made).  ``wall_time`` sums the
     seconds spent in each participant's ``solve`` on this rank.
+    ``linear_columns`` / ``linear_time`` count the directions pushed through
+    the participants' homogeneous (linear) passes by the acceleration in
+    this step and the seconds they took (interface Newton: J·v products, or
+    the Jacobian's columns when it is built); ``setup_time`` the seconds
+    the acceleration spent building and factorising an interface Jacobian
+    in this step (included in ``linear_time`` for the passes).
     """
 
     step: int
@@ -55,6 +61,9 @@ class StepReport:
     omega: list = field(default_factory=list)
     wall_time: dict = field(default_factory=dict)
     wall_time_iterations: list = field(default_factory=list)
+    linear_columns: int = 0
+    linear_time: float = 0.0
+    setup_time: float = 0.0
 
     @property
     def total_filtered(self) -> int:
@@ -182,6 +191,12 @@ class CouplingScheme:
             coupled, known=list(self.writer_of) + read_only)
         self.acceleration = acceleration if acceleration is not None else ConstantRelaxation(1.0)
         self.acceleration.bind(self.layout, self.reducer, self.convergence)
+        attach = getattr(self.acceleration, "attach_scheme", None)
+        if attach is not None:   # an acceleration that uses the participants' linear parts
+            attach(self)
+        self.current_data = None        # every field at the last evaluated iterate
+        self._linear_columns = 0
+        self._linear_time = 0.0
         self.log = log
         if log is not None:
             log.open(coupled, names, rank=self.reducer.rank)
@@ -199,6 +214,52 @@ class CouplingScheme:
         """The current interface data ``{field: array}`` (after a step: the
         data as written by the participants in its last iteration)."""
         return self._values
+
+    # ------------------------------------------------------- linear part
+    @property
+    def supports_homogeneous(self) -> bool:
+        """Whether every participant provides its homogeneous (linear) pass."""
+        return all(p.homogeneous is not None for p in self.participants)
+
+    def homogeneous_sweep(self, V: np.ndarray, at: Optional[dict] = None) -> np.ndarray:
+        """``J V``: the Jacobian of one sweep x -> x̃ applied to the columns of
+        ``V`` (shape ``(layout.size, m)``, this rank's packed entries).
+
+        The sweep is affine for linear participants, ``x̃ = J x + g``; its
+        linear part is the same sweep (same groups, same data flow) through
+        each participant's ``homogeneous`` pass, with every field that is
+        not a coupled input set to zero. ``at`` is the linearisation point
+        (default: the data of the last evaluated iterate). Collective."""
+        V = np.asarray(V, dtype=np.float64)
+        if V.ndim == 1:
+            V = V[:, None]
+        lay = self.layout
+        at = self.current_data if at is None else at
+        at = at if at is not None else self._values
+        t0 = _time.perf_counter()
+        m = V.shape[1]
+        data = {f: np.zeros((np.asarray(v).size, m)) for f, v in self._values.items()}
+        for f in lay.fields:
+            data[f] = V[lay.slices[f]]
+        for group in self.order:
+            outs = {}
+            for name in group:
+                outs.update(self._by_name[name].apply_homogeneous(data, at))
+            data.update(outs)
+        out = np.empty((lay.size, m))
+        for f in lay.fields:
+            out[lay.slices[f]] = data[f]
+        self._linear_columns += m
+        self._linear_time += _time.perf_counter() - t0
+        return out
+
+    def linearization_key(self, at: Optional[dict] = None) -> tuple:
+        """Which linear piece of every participant applies at ``at``
+        (default: the last evaluated iterate); () for linear participants."""
+        at = self.current_data if at is None else at
+        at = at if at is not None else self._values
+        return tuple((p.name, p.linearization_key(at)) for p in self.participants
+                     if p.linearization_key is not None)
 
     # ------------------------------------------------------------- running
     def _run(self, p: Participant, data, step, iteration, wall):
@@ -252,6 +313,7 @@ class CouplingScheme:
         for p in self.participants:
             if p.on_step_begin is not None:
                 p.on_step_begin(step, time)
+        self._linear_columns, self._linear_time = 0, 0.0
         acc.begin_step()
         x_n = lay.pack(self._values)      # last step's converged values
         x = x_n.copy()
@@ -296,6 +358,7 @@ class CouplingScheme:
                         f"field {bad!r} is {nr[bad]:.3e} (first significant residual of the step "
                         f"{first[bad]:.3e}, bound factor {conv.divergence_factor:g})",
                         step=step, iteration=k, field=bad, residuals=nr)
+                self.current_data = data
                 acc.observe(x, xt, r)
                 done = all(conv.field_converged(nr, nxt).values())
                 if done and k + 1 >= conv.min_iterations:
@@ -316,13 +379,16 @@ class CouplingScheme:
                 self._log_iteration(row, acc.info(), report)
                 x = x_new
         except CouplingDiverged:
+            self._linear_figures(report)
             report.status = "diverged"
             self._log_step(report)
             raise
         except CouplingNotConverged:
+            self._linear_figures(report)
             report.status = "not_converged"
             self._log_step(report)
             raise
+        self._linear_figures(report)
         acc.end_step(report.converged)
         self._values = data
         self._previous_x = x_n if self.extrapolation == 1 else None
@@ -332,6 +398,11 @@ class CouplingScheme:
             if p.on_step_end is not None:
                 p.on_step_end(step, time, report.converged)
         return report
+
+    def _linear_figures(self, report):
+        report.linear_columns = self._linear_columns
+        report.linear_time = self._linear_time
+        report.setup_time = float(getattr(self.acceleration, "step_setup_time", 0.0))
 
     def _info_no_update(self):
         info = dict(self.acceleration.info())

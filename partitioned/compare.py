@@ -58,6 +58,8 @@ def method_name(cfg: dict) -> str:
         return "monolithic"
     acc = sol["acceleration"]
     extra = f"(omega={acc['omega']:g})" if acc["type"] == "constant" else ""
+    if acc["type"] == "interface-newton":
+        extra = f"({acc['jacobian']})"
     return f"{sol['scheme']}/{acc['type']}{extra}"
 
 

@@ -159,7 +159,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
 }
 
 ACCELERATION_SCHEMA: dict[str, Key] = {
-    "type": Key((str,), "iqn-ils", "acceleration", choices=("constant", "aitken", "iqn-ils")),
+    "type": Key((str,), "iqn-ils", "acceleration",
+                choices=("constant", "aitken", "iqn-ils", "interface-newton")),
     "omega": Key(NUMBER, 0.5, "constant relaxation factor, Aitken's first factor, "
                  "IQN-ILS's first-iteration relaxation", check=lambda v: None if 0 < v <= 2 else "must lie in (0, 2]"),
     "max_omega": Key(NUMBER, 1.0, "bound on Aitken's factor", check=_positive),
@@ -172,6 +173,19 @@ ACCELERATION_SCHEMA: dict[str, Key] = {
                    "first residual or value, or by the run's first residual kept for every step "
                    "(frozen: the QN model is then never rebuilt)",
                    choices=("residual", "value", "frozen", "none")),
+    # interface Newton (couplers/newton.py)
+    "jacobian": Key((str,), "assembled", "interface-newton: J built once per dt and "
+                    "LU-factorised, or GMRES with J v products and recycled Krylov vectors",
+                    choices=("assembled", "matrix-free")),
+    "block_size": Key((int,), 400, "interface-newton (assembled): Jacobian columns per "
+                      "multi-right-hand-side solve (bounds memory)", check=_positive),
+    "gmres_rtol": Key(NUMBER, 1e-12, "interface-newton (matrix-free): GMRES relative "
+                      "tolerance (floor under the target set by the coupling tolerance)",
+                      check=_open_unit),
+    "gmres_max_iterations": Key((int,), 3000, "interface-newton (matrix-free): Krylov "
+                                "iterations per update (no restart)", check=_positive),
+    "max_recycled": Key((int,), 4000, "interface-newton (matrix-free): cap on the Krylov "
+                        "pairs recycled across steps", check=_positive),
 }
 ABSOLUTE_TOLERANCE_DEFAULTS = {"pressure": 1e-8, "velocity": 1e-14, "force": 1e-12,
                                "flow_rate": 1e-16}

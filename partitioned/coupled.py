@@ -23,6 +23,7 @@ import time as _time
 from dataclasses import dataclass
 
 import numpy as np
+from mpi4py import MPI
 from petsc4py import PETSc
 
 from couplers import Participant
@@ -283,10 +284,13 @@ class PartitionedSolver:
                 read_fields.append("absorption_rate")
                 write_fields.append("absorption_pressure")
             participants.append(Participant(name, read_fields, write_fields,
-                                            self._solve_function(name, reads, writes)))
+                                            self._solve_function(name, reads, writes),
+                                            homogeneous=self._homogeneous_function(name, reads, writes)))
         if problem.valve is not None:
             participants.append(Participant("absorption_valve", ["absorption_pressure"],
-                                            ["absorption_rate"], self._valve_solve))
+                                            ["absorption_rate"], self._valve_solve,
+                                            homogeneous=self._valve_homogeneous,
+                                            linearization_key=self._valve_open_at))
         self.participants = participants
         self.scheme = scheme_factory(participants, self.initial_values())
 
@@ -329,6 +333,74 @@ class PartitionedSolver:
                 result["absorption_pressure"] = np.array([p] if self._root() else [])
             return result
         return solve
+
+    def _homogeneous_function(self, name, reads, writes):
+        """The subsolver's linear part on a block of m directions: A X = -sum B Y
+        (no sources, no previous-step terms: b and every output offset left
+        out), all m right-hand sides in one MUMPS multi-RHS call; outputs O X
+        through the same transfers as :meth:`_solve_function`."""
+        sub = self.problem.subsolvers[name]
+        comm = self.problem.comm
+
+        def dense(rows, m):
+            M = PETSc.Mat().createDense(((rows, None), (None, m)), comm=comm)
+            M.setUp()
+            return M
+
+        def homogeneous(data, at):
+            m = next(iter(data.values())).shape[1]
+            n = sub.A.getLocalSize()[0]
+            R = dense(n, m)
+            R.getDenseArray()[:] = 0.0
+            R.assemble()
+            for link in reads:
+                Yd = data[link.field]
+                if comm.allreduce(int(np.any(Yd != 0.0)), op=MPI.MAX) == 0:
+                    continue  # a zero block of directions: nothing to solve for
+                B = sub.inputs[link.input].B
+                Y = dense(B.getLocalSize()[1], m)
+                Ya = Y.getDenseArray()
+                Ya[:] = 0.0
+                Ya[link.transfer.rows] = Yd
+                Y.assemble()
+                BY = B.matMult(Y)
+                R.axpy(-1.0, BY)
+                for o in (Y, BY):
+                    o.destroy()
+            if "absorption_rate" in data:
+                q = comm.bcast(data["absorption_rate"][0].copy() if self._root() else None, root=0)
+                b = sub.inputs["absorption_rate"].B.getArray(readonly=True)
+                R.getDenseArray()[:] -= np.outer(b, q)
+                R.assemble()
+            X = dense(n, m)
+            sub.factorize().solve_block(R, X)
+            result = {}
+            for link in writes:
+                OX = sub.outputs[link.output].O.matMult(X)
+                TOX = link.transfer.M.matMult(OX)
+                result[link.field] = TOX.getDenseArray()[link.transfer.rows].copy()
+                for o in (OX, TOX):
+                    o.destroy()
+            if "absorption_pressure" in sub.outputs and self.problem.valve is not None:
+                o = sub.outputs["absorption_pressure"].O.getArray(readonly=True)
+                p = comm.allreduce(o @ X.getDenseArray(), op=MPI.SUM)
+                result["absorption_pressure"] = p[None, :] if self._root() else np.zeros((0, m))
+            for o in (R, X):
+                o.destroy()
+            PETSc.garbage_cleanup(comm)  # see Subsolver.solve
+            return result
+        return homogeneous
+
+    def _valve_open_at(self, at):
+        """Whether the valve is open at the iterate ``at`` (same on every rank)."""
+        p = float(at["absorption_pressure"][0]) if self._root() else None
+        return bool(self.problem.comm.bcast(
+            self.problem.valve.rate(p) > 0 if self._root() else None, root=0))
+
+    def _valve_homogeneous(self, data, at):
+        """dQ = beta dp where the valve is open at ``at``, 0 where shut."""
+        slope = self.problem.valve.beta if self._valve_open_at(at) else 0.0
+        return {"absorption_rate": slope * data["absorption_pressure"]}
 
     def _valve_solve(self, data):
         p = data["absorption_pressure"]

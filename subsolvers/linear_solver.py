@@ -7,6 +7,7 @@ the subsolver.
 """
 from __future__ import annotations
 
+import numpy as np
 from petsc4py import PETSc
 
 DEFAULT_OPTIONS = {"ksp_type": "preonly", "pc_type": "lu",
@@ -75,6 +76,26 @@ class DirectSolver:
         if norm != norm or norm == float("inf"):
             raise LinearSolverError(f"{self.name}: solve returned inf/nan")
         return x
+
+    def solve_block(self, B, X):
+        """Solve A X = B for a block of right-hand sides in one call (MUMPS
+        multi-RHS: far cheaper per column than separate solves).
+
+        B, X: dense PETSc Mats (``createDense``) with A's row layout; X is
+        overwritten. Raises if the solver is not a factorisation or the
+        result is unusable."""
+        if self.ksp.getPC().getType() not in ("lu", "cholesky"):
+            raise LinearSolverError(f"{self.name}: a block solve needs a direct factorisation "
+                                    f"(pc_type lu/cholesky), not {self.ksp.getPC().getType()!r}")
+        try:
+            self.ksp.getPC().getFactorMatrix().matSolve(B, X)
+        except PETSc.Error as exc:
+            raise LinearSolverError(f"{self.name}: block solve failed ({exc})") from exc
+        self._check_mumps("block solve")
+        bad = int(not np.all(np.isfinite(X.getDenseArray())))
+        if X.getComm().tompi4py().allreduce(bad):   # collective, like solve
+            raise LinearSolverError(f"{self.name}: block solve returned inf/nan")
+        return X
 
     def destroy(self):
         self.ksp.destroy()

@@ -1,0 +1,385 @@
+"""Interface Newton: the coupling equation solved with the exact interface Jacobian.
+
+One sweep of the participants is a map ``x -> x̃ = H(x)`` of the interface
+vector; the coupling equation is ``r(x) = H(x) - x = 0``. When every
+participant is linear (backward Euler, fixed Δt) ``H`` is affine, ``H(x) =
+J x + g``, with a Jacobian ``J`` that is the same in every step; Newton's
+update ``(I - J) δ = r(x_k)``, ``x_{k+1} = x_k + δ`` is then exact, so a step
+costs a predictor (the last step's values), one sweep for ``r``, one solve
+with ``I - J`` and one sweep for the fields — two coupling iterations.
+
+``J v`` is *not* a finite difference: it is one sweep of the participants'
+homogeneous passes (:attr:`couplers.Participant.homogeneous`: the same
+solves with every source and previous-step term removed), provided by
+:meth:`couplers.CouplingScheme.homogeneous_sweep`, for a block of
+directions at once. Two ways of using it (``jacobian``):
+
+* ``"assembled"``: ``J`` is built column by column from homogeneous sweeps of
+  blocks of unit vectors (``block_size`` columns per call, so that a
+  participant solves them with one multi-right-hand-side call), gathered on
+  rank 0, balanced by the per-field scales and ``I - J`` LU-factorised
+  densely once (LAPACK ``getrf`` via scipy). Each update is then one
+  back-substitution on rank 0 (the interface vector is gathered and the
+  update scattered back). The set-up time is reported per step
+  (:attr:`step_setup_time`, ``StepReport.setup_time``). The factor is kept
+  for the acceleration's life (one scheme = one Δt and one scene: a new Δt
+  or scene builds new subsolvers, a new scheme and so a new Jacobian); it is
+  *not* part of the restart state (≈ 8 n² bytes): after
+  :meth:`load_state_dict` it is rebuilt at the first update, from the same
+  deterministic sweeps.
+* ``"matrix-free"``: ``(I - J) δ = r`` by GMRES (PETSc KSP, a Python shell
+  matrix whose product is a homogeneous sweep), with the Krylov vectors
+  recycled across steps, since the map does not change: every pair
+  ``(v, (I - J) v)`` the solver produced is kept, orthonormalised (``Q =
+  (I - J) Z``, ``QᵀQ = I`` in the scaled inner product). An update first
+  solves the projected least-squares problem ``min ||r - Q c||`` (``δ0 =
+  Z c``, no sweep at all); only if that leaves a residual above the target
+  is GMRES run, on the deflated operator ``(I - QQᵀ)(I - J)``, and its new
+  pairs join the store (up to ``max_recycled`` pairs). The store is part of
+  the restart state.
+
+Target of each linear solve: after the update the coupling residual is the
+linear solve's residual (the map is affine), so it is solved until every
+field's residual is below ``newton_margin`` (0.1) × its convergence
+threshold at this iteration; the next sweep then converges.
+
+Piecewise-linear participants (the absorption valve) report which piece
+applies (:attr:`couplers.Participant.linearization_key`); one Jacobian (or
+one Krylov store) is kept per piece, which makes the iteration a
+semi-smooth Newton method.
+
+Scaling: Pascals and metres per second are never mixed unscaled. The
+per-field scales come from the Jacobian itself, once: one homogeneous sweep
+of one random direction per field gives the norms ``N_gf`` of the field
+blocks of ``J``, and the diagonal similarity that balances that small
+matrix (LAPACK ``gebal``, powers of 2, so scaling adds no round-off) gives
+``s_f``; the solves work with ``x_f / s_f``. (Residual-based scales do not
+serve here: at the first step from rest a field can be exactly zero and
+its scale would be its absolute tolerance, 1e-14, which wrecks the Krylov
+inner product.) The scales are fixed for the run, so the recycled Krylov
+basis stays orthonormal from step to step.
+"""
+from __future__ import annotations
+
+import math
+import time as _time
+
+import numpy as np
+
+from .acceleration import Acceleration
+
+JACOBIANS = ("assembled", "matrix-free")
+
+#: the linear solve's residual target, as a fraction of the coupling threshold
+NEWTON_MARGIN = 0.1
+
+
+class InterfaceNewton(Acceleration):
+    """Newton's method on ``H(x) - x = 0`` with the exact interface Jacobian.
+
+    Parameters
+    ----------
+    jacobian: ``"assembled"`` | ``"matrix-free"`` (see the module docstring).
+    block_size: columns per homogeneous sweep when ``J`` is assembled (bounds
+        the memory of the participants' multi-right-hand-side solves).
+    gmres_rtol: relative tolerance of GMRES (a floor below the absolute
+        target derived from the coupling thresholds).
+    gmres_max_iterations: Krylov iterations per update (no restart: GMRES
+        is then the minimal-residual method over the whole space).
+    max_recycled: cap on the recycled pairs of the matrix-free variant.
+    """
+
+    type_name = "interface-newton"
+
+    def __init__(self, jacobian="assembled", block_size=400, gmres_rtol=1e-12,
+                 gmres_max_iterations=3000, max_recycled=4000):
+        super().__init__(scaling="none")
+        if jacobian not in JACOBIANS:
+            raise ValueError(f"jacobian must be one of {JACOBIANS}, not {jacobian!r}")
+        if block_size < 1 or gmres_max_iterations < 1 or max_recycled < 1:
+            raise ValueError("block_size, gmres_max_iterations and max_recycled must be >= 1")
+        if not 0 < gmres_rtol < 1:
+            raise ValueError("gmres_rtol must lie in (0, 1)")
+        self.jacobian = jacobian
+        self.block_size = int(block_size)
+        self.gmres_rtol = float(gmres_rtol)
+        self.gmres_max_iterations = int(gmres_max_iterations)
+        self.max_recycled = int(max_recycled)
+        self.scheme = None
+        self._factors = {}        # assembled: linearisation key -> (lu, piv, scale)
+        self._stores = {}         # matrix-free: key -> {"Z", "Q"} (scaled, local rows)
+        self.step_setup_time = 0.0
+        self.setup_time = 0.0     # whole run
+        self.gmres_iterations = 0  # whole run (matrix-free)
+        self._last_used = 0
+        self._last_dropped = 0
+        self.field_scales = None  # {field: s_f}: physical = s_f * scaled, fixed for the run
+        self._scale = None
+
+    # ----------------------------------------------------------- binding
+    def attach_scheme(self, scheme):
+        """Called by :class:`couplers.CouplingScheme`: the source of ``J v``."""
+        if not scheme.supports_homogeneous:
+            missing = [p.name for p in scheme.participants if p.homogeneous is None]
+            raise ValueError(f"interface-newton needs every participant's homogeneous "
+                             f"(linear) pass; missing for {missing}")
+        self.scheme = scheme
+
+    def begin_step(self):
+        super().begin_step()
+        self.step_setup_time = 0.0
+
+    # -------------------------------------------------------- distribution
+    @property
+    def _comm(self):
+        return self.reducer.comm if self.reducer.size > 1 else None
+
+    def _counts(self):
+        n = self.layout.size
+        return [n] if self._comm is None else self._comm.allgather(n)
+
+    def _gather(self, a):
+        """Local rows -> global rows on rank 0 (None elsewhere)."""
+        if self._comm is None:
+            return a
+        parts = self._comm.gather(a, root=0)
+        return np.concatenate(parts, axis=0) if self._comm.rank == 0 else None
+
+    def _scatter(self, a):
+        """Global rows on rank 0 -> this rank's rows."""
+        if self._comm is None:
+            return a
+        if self._comm.rank == 0:
+            bounds = np.cumsum([0] + self._counts())
+            a = [a[b0:b1] for b0, b1 in zip(bounds[:-1], bounds[1:])]
+        else:
+            self._counts()
+        return self._comm.scatter(a, root=0)
+
+    def _bcast(self, obj):
+        return obj if self._comm is None else self._comm.bcast(obj, root=0)
+
+    # ----------------------------------------------------------- scaling
+    def _balance(self):
+        """Per-field scales that balance the field blocks of J (module docstring)."""
+        from scipy.linalg import matrix_balance
+        lay = self.layout
+        F = len(lay.fields)
+        rng = np.random.default_rng(12345 + self.reducer.rank)
+        V = np.zeros((lay.size, F))
+        for j, f in enumerate(lay.fields):
+            V[lay.slices[f], j] = rng.standard_normal(lay.sizes[f])
+        JV = self.scheme.homogeneous_sweep(V)
+        nv = self.reducer.sum(np.array([np.dot(V[lay.slices[f], j], V[lay.slices[f], j])
+                                        for j, f in enumerate(lay.fields)]))
+        sq = self.reducer.sum(np.array([[np.dot(JV[lay.slices[g], j], JV[lay.slices[g], j])
+                                         for j in range(F)] for g in lay.fields]))
+        Nmat = np.sqrt(sq) / np.sqrt(np.maximum(nv, 1e-300))[None, :]
+        Nmat[~np.isfinite(Nmat)] = 0.0
+        _, (d, _) = matrix_balance(Nmat, permute=False, separate=True)
+        d = np.clip(d, 2.0 ** -1000, 2.0 ** 1000)
+        self.field_scales = {f: float(d[j]) for j, f in enumerate(lay.fields)}
+        self._scale = lay.expand(self.field_scales)
+
+    # ------------------------------------------------------------ update
+    def update(self):
+        if self._scale is None:
+            self._balance()
+        key = self.scheme.linearization_key()
+        if self.jacobian == "assembled":
+            delta = self._assembled_delta(key)
+        else:
+            delta = self._matrix_free_delta(key)
+        return self._x + delta
+
+    def _targets(self):
+        """Absolute target of the scaled 2-norm of the linear residual: below it
+        every field's residual is under NEWTON_MARGIN × its threshold."""
+        nxt = self.layout.field_norms(self._xt, self.reducer)
+        th = self.convergence.thresholds(nxt) if self.convergence is not None else \
+            {f: 1e-8 * nxt[f] for f in self.layout.fields}
+        return NEWTON_MARGIN * min(th[f] / self.field_scales[f] for f in self.layout.fields)
+
+    # ---------------------------------------------------------- assembled
+    def _build_jacobian(self, key):
+        t0 = _time.perf_counter()
+        counts = self._counts()
+        N = int(sum(counts))
+        rank = 0 if self._comm is None else self._comm.rank
+        start = int(sum(counts[:rank]))
+        n = self.layout.size
+        scale = self._scale                             # physical = scale * scaled
+        root = rank == 0
+        J = np.empty((N, N)) if root else None
+        for j0 in range(0, N, self.block_size):
+            j1 = min(N, j0 + self.block_size)
+            V = np.zeros((n, j1 - j0))
+            mine = np.arange(max(j0, start), min(j1, start + n))
+            V[mine - start, mine - j0] = scale[mine - start]   # scaled unit vectors
+            JV = self.scheme.homogeneous_sweep(V)
+            JV /= scale[:, None]
+            block = self._gather(JV)
+            if root:
+                J[:, j0:j1] = block
+        lu = None
+        if root:
+            from scipy.linalg import lu_factor
+            J *= -1.0
+            J[np.diag_indices(N)] += 1.0
+            lu = lu_factor(J, overwrite_a=True, check_finite=False)
+            bad = not np.all(np.isfinite(lu[0][np.diag_indices(N)]))
+        else:
+            bad = None
+        if self._bcast(bad):
+            raise FloatingPointError("interface-newton: I - J has non-finite LU factors")
+        self._factors[key] = lu
+        dt = self.reducer.max_float(_time.perf_counter() - t0)
+        self.step_setup_time += dt
+        self.setup_time += dt
+
+    def _assembled_delta(self, key):
+        if key not in self._factors:
+            self._build_jacobian(key)
+        lu, scale = self._factors[key], self._scale
+        rhat = self._gather(self._r / scale)
+        d = None
+        if lu is not None:
+            from scipy.linalg import lu_solve
+            d = lu_solve(lu, rhat, check_finite=False)
+        self._last_used = int(sum(self._counts()))
+        return self._scatter(d) * scale
+
+    # -------------------------------------------------------- matrix-free
+    def _store(self, key):
+        if key not in self._stores:
+            self._stores[key] = {"Z": np.zeros((self.layout.size, 0)),
+                                 "Q": np.zeros((self.layout.size, 0))}
+        return self._stores[key]
+
+    def _dots(self, A, B):
+        return self.reducer.sum(A.T @ B) if A.size and B.size else np.zeros((A.shape[1], B.shape[1]))
+
+    def _append(self, st, Z, AZ):
+        """Add pairs (Z, AZ = (I - J) Z) to the store: AZ orthonormalised against
+        the store (block Gram-Schmidt, twice) and within itself (pivoted QR on
+        rank 0), Z transformed alike; numerically dependent pairs are dropped."""
+        if Z.shape[1] == 0:
+            return 0
+        room = self.max_recycled - st["Q"].shape[1]
+        if room <= 0:
+            return Z.shape[1]
+        Q = st["Q"]
+        for _ in range(2):
+            H = self._dots(Q, AZ)
+            AZ = AZ - Q @ H
+            Z = Z - st["Z"] @ H
+        from scipy.linalg import qr, solve_triangular
+        g = self._gather(AZ)
+        info = None
+        if g is not None:
+            _, R, perm = qr(g, mode="economic", pivoting=True, check_finite=False)
+            d = np.abs(np.diag(R))
+            k = int(np.sum(d > 1e-10 * d[0])) if d.size and d[0] > 0 else 0
+            k = min(k, room)
+            info = (R[:k, :k], perm[:k])
+        R, perm = self._bcast(info)
+        k = len(perm)
+        if k:
+            Qn = solve_triangular(R.T, AZ[:, perm].T, lower=True, check_finite=False).T
+            Zn = solve_triangular(R.T, Z[:, perm].T, lower=True, check_finite=False).T
+            # one more pass: X R^-1 loses orthogonality like eps * cond(R)
+            H = self._dots(Qn, Qn)
+            L = np.linalg.cholesky(H)
+            Qn = solve_triangular(L, Qn.T, lower=True, check_finite=False).T
+            Zn = solve_triangular(L, Zn.T, lower=True, check_finite=False).T
+            st["Q"] = np.hstack([st["Q"], Qn])
+            st["Z"] = np.hstack([st["Z"], Zn])
+        return Z.shape[1] - k
+
+    def _matrix_free_delta(self, key):
+        st = self._store(key)
+        w = 1.0 / self._scale
+        r = self._r * w
+        c = self._dots(st["Q"], r[:, None])[:, 0]
+        r1 = r - st["Q"] @ c
+        target = self._targets()
+        res = self.reducer.norm(r1)
+        self._last_dropped = 0
+        if res > target:
+            V, AV = self._gmres(st, r1, max(target, self.gmres_rtol * self.reducer.norm(r)), w)
+            self._last_dropped = self._append(st, V, AV)
+            c = self._dots(st["Q"], r[:, None])[:, 0]
+        self._last_used = st["Q"].shape[1]
+        return (st["Z"] @ c) / w
+
+    def _gmres(self, st, b, atol, w):
+        """GMRES on (I - QQᵀ) Â e = b (Â = I - J scaled); returns the pairs
+        (v, Â v) of every product it made."""
+        from petsc4py import PETSc
+        comm = PETSc.COMM_SELF if self._comm is None else PETSc.Comm(self._comm)
+        n, N = self.layout.size, int(sum(self._counts()))
+        pairs_v, pairs_av = [], []
+        scheme, reducer = self.scheme, self.reducer
+        Q = st["Q"]
+
+        class Deflated:
+            def mult(self, mat, x, y):
+                v = x.getArray(readonly=True).copy()
+                av = v - scheme.homogeneous_sweep((v / w)[:, None])[:, 0] * w
+                pairs_v.append(v)
+                pairs_av.append(av)
+                if Q.shape[1]:
+                    av = av - Q @ reducer.sum(Q.T @ av)
+                y.setArray(av)
+
+        A = PETSc.Mat().createPython(((n, N), (n, N)), Deflated(), comm=comm)
+        A.setUp()
+        ksp = PETSc.KSP().create(comm)
+        ksp.setOperators(A)
+        ksp.setType("gmres")
+        # at most N products: beyond that GMRES only circles in round-off
+        maxit = min(self.gmres_max_iterations, N - st["Q"].shape[1] + 1)
+        ksp.setGMRESRestart(maxit)
+        ksp.getPC().setType("none")
+        ksp.setTolerances(rtol=1e-300, atol=atol, divtol=1e300, max_it=maxit)
+        bv = PETSc.Vec().createMPI((n, N), comm=comm)
+        bv.setArray(b)
+        xv = bv.duplicate()
+        xv.set(0.0)
+        ksp.solve(bv, xv)
+        self.gmres_iterations += ksp.getIterationNumber()
+        for o in (ksp, A, bv, xv):
+            o.destroy()
+        if not pairs_v:
+            return np.zeros((n, 0)), np.zeros((n, 0))
+        return np.column_stack(pairs_v), np.column_stack(pairs_av)
+
+    # -------------------------------------------------------------- info
+    def info(self):
+        return {"omega": math.nan, "qn_used": self._last_used,
+                "qn_filtered": self._last_dropped, "qn_dropped": 0}
+
+    def state_dict(self):
+        d = super().state_dict()
+        d.update(jacobian=self.jacobian, setup_time=self.setup_time,
+                 gmres_iterations=self.gmres_iterations, field_scales=self.field_scales)
+        if self.jacobian == "matrix-free":
+            d["stores"] = [(k, {n: a.copy() for n, a in st.items()}) for k, st in self._stores.items()]
+        return d
+
+    def load_state_dict(self, d):
+        super().load_state_dict(d)
+        if d.get("jacobian") != self.jacobian:
+            raise ValueError(f"state of an interface-newton with jacobian {d.get('jacobian')!r} "
+                             f"loaded into one with {self.jacobian!r}")
+        self.setup_time = float(d.get("setup_time", 0.0))
+        self.gmres_iterations = int(d.get("gmres_iterations", 0))
+        self.field_scales = d.get("field_scales")
+        self._scale = None if self.field_scales is None else self.layout.expand(self.field_scales)
+        self._factors = {}   # rebuilt at the next update
+        self._stores = {}
+        for k, st in d.get("stores", []):
+            k = tuple(tuple(x) if isinstance(x, list) else x for x in k)
+            if st["Q"].shape[0] != self.layout.size:
+                raise ValueError("stored Krylov vectors do not match the interface size")
+            self._stores[k] = {n: np.array(a, dtype=np.float64) for n, a in st.items()}
