@@ -347,26 +347,49 @@ class PartitionedSolver:
             M.setUp()
             return M
 
+        def stride(M, which):   # this rank's owned rows (0) or columns (1) of M
+            r0, r1 = M.getOwnershipRange() if which == 0 else M.getOwnershipRangeColumn()
+            return PETSc.IS().createStride(r1 - r0, first=r0, step=1, comm=comm)
+
+        def interface_is(M, which, rows):
+            r0 = (M.getOwnershipRange() if which == 0 else M.getOwnershipRangeColumn())[0]
+            return PETSc.IS().createGeneral(np.asarray(rows, dtype=PETSc.IntType) + r0, comm=comm)
+
+        # the blocks restricted to the interface entries the fields carry (built
+        # once): B_k's columns at the received entries, T O's rows at the sent ones,
+        # so no product ever touches a full-size auxiliary vector
+        B_sub = {l.field: sub.inputs[l.input].B.createSubMatrix(
+            stride(sub.inputs[l.input].B, 0),
+            interface_is(sub.inputs[l.input].B, 1, l.transfer.rows)) for l in reads}
+        C_sub = {}
+        for l in writes:
+            C = l.transfer.M.matMult(sub.outputs[l.output].O)
+            C_sub[l.field] = C.createSubMatrix(interface_is(C, 0, l.transfer.rows), stride(C, 1))
+            C.destroy()
+
         def homogeneous(data, at):
             m = next(iter(data.values())).shape[1]
             n = sub.A.getLocalSize()[0]
-            R = dense(n, m)
-            R.getDenseArray()[:] = 0.0
-            R.assemble()
+            R = None
             for link in reads:
                 Yd = data[link.field]
                 if comm.allreduce(int(np.any(Yd != 0.0)), op=MPI.MAX) == 0:
                     continue  # a zero block of directions: nothing to solve for
-                B = sub.inputs[link.input].B
-                Y = dense(B.getLocalSize()[1], m)
-                Ya = Y.getDenseArray()
-                Ya[:] = 0.0
-                Ya[link.transfer.rows] = Yd
+                Y = dense(Yd.shape[0], m)
+                Y.getDenseArray()[:] = Yd
                 Y.assemble()
-                BY = B.matMult(Y)
-                R.axpy(-1.0, BY)
-                for o in (Y, BY):
-                    o.destroy()
+                BY = B_sub[link.field].matMult(Y)
+                Y.destroy()
+                if R is None:
+                    R = BY
+                    R.scale(-1.0)
+                else:
+                    R.axpy(-1.0, BY)
+                    BY.destroy()
+            if R is None:
+                R = dense(n, m)
+                R.getDenseArray()[:] = 0.0
+                R.assemble()
             if "absorption_rate" in data:
                 q = comm.bcast(data["absorption_rate"][0].copy() if self._root() else None, root=0)
                 b = sub.inputs["absorption_rate"].B.getArray(readonly=True)
@@ -376,11 +399,9 @@ class PartitionedSolver:
             sub.factorize().solve_block(R, X)
             result = {}
             for link in writes:
-                OX = sub.outputs[link.output].O.matMult(X)
-                TOX = link.transfer.M.matMult(OX)
-                result[link.field] = TOX.getDenseArray()[link.transfer.rows].copy()
-                for o in (OX, TOX):
-                    o.destroy()
+                CX = C_sub[link.field].matMult(X)
+                result[link.field] = CX.getDenseArray().copy()
+                CX.destroy()
             if "absorption_pressure" in sub.outputs and self.problem.valve is not None:
                 o = sub.outputs["absorption_pressure"].O.getArray(readonly=True)
                 p = comm.allreduce(o @ X.getDenseArray(), op=MPI.SUM)
