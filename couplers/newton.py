@@ -74,6 +74,56 @@ JACOBIANS = ("assembled", "matrix-free")
 NEWTON_MARGIN = 0.1
 
 
+class RowDistribution:
+    """The packed interface vector's rows over the ranks: rank k owns the k-th
+    slice of the global vector (concatenation in rank order)."""
+
+    def __init__(self, reducer, n_local: int):
+        self.comm = reducer.comm if reducer.size > 1 else None
+        self.counts = [n_local] if self.comm is None else self.comm.allgather(n_local)
+        self.rank = 0 if self.comm is None else self.comm.rank
+        self.start = int(sum(self.counts[:self.rank]))
+        self.total = int(sum(self.counts))
+
+    def gather(self, a):
+        """Local rows -> global rows on rank 0 (None elsewhere)."""
+        if self.comm is None:
+            return a
+        parts = self.comm.gather(a, root=0)
+        return np.concatenate(parts, axis=0) if self.rank == 0 else None
+
+    def scatter(self, a):
+        """Global rows on rank 0 -> this rank's rows."""
+        if self.comm is None:
+            return a
+        if self.rank == 0:
+            bounds = np.cumsum([0] + self.counts)
+            a = [a[b0:b1] for b0, b1 in zip(bounds[:-1], bounds[1:])]
+        return self.comm.scatter(a, root=0)
+
+    def bcast(self, obj):
+        return obj if self.comm is None else self.comm.bcast(obj, root=0)
+
+
+def assemble_jacobian(scheme, scale, block_size: int = 400):
+    """``S⁻¹ J S`` of one sweep of ``scheme`` (``S = diag(scale)``, this rank's
+    entries), as a dense array on rank 0 (None elsewhere), built from
+    homogeneous sweeps of blocks of ``block_size`` unit vectors. Collective."""
+    rows = RowDistribution(scheme.reducer, scheme.layout.size)
+    n, N = scheme.layout.size, rows.total
+    scale = np.asarray(scale, dtype=np.float64)
+    J = np.empty((N, N)) if rows.rank == 0 else None
+    for j0 in range(0, N, block_size):
+        j1 = min(N, j0 + block_size)
+        V = np.zeros((n, j1 - j0))
+        mine = np.arange(max(j0, rows.start), min(j1, rows.start + n))
+        V[mine - rows.start, mine - j0] = scale[mine - rows.start]   # scaled unit vectors
+        block = rows.gather(scheme.homogeneous_sweep(V) / scale[:, None])
+        if J is not None:
+            J[:, j0:j1] = block
+    return J
+
+
 class InterfaceNewton(Acceleration):
     """Newton's method on ``H(x) - x = 0`` with the exact interface Jacobian.
 
@@ -113,6 +163,7 @@ class InterfaceNewton(Acceleration):
         self.gmres_iterations = 0  # whole run (matrix-free)
         self._last_used = 0
         self._last_dropped = 0
+        self._rowdist = None
         self.field_scales = None  # {field: s_f}: physical = s_f * scaled, fixed for the run
         self._scale = None
 
@@ -131,33 +182,19 @@ class InterfaceNewton(Acceleration):
 
     # -------------------------------------------------------- distribution
     @property
-    def _comm(self):
-        return self.reducer.comm if self.reducer.size > 1 else None
-
-    def _counts(self):
-        n = self.layout.size
-        return [n] if self._comm is None else self._comm.allgather(n)
+    def _rows(self):
+        if self._rowdist is None:   # the layout is fixed once bound
+            self._rowdist = RowDistribution(self.reducer, self.layout.size)
+        return self._rowdist
 
     def _gather(self, a):
-        """Local rows -> global rows on rank 0 (None elsewhere)."""
-        if self._comm is None:
-            return a
-        parts = self._comm.gather(a, root=0)
-        return np.concatenate(parts, axis=0) if self._comm.rank == 0 else None
+        return self._rows.gather(a)
 
     def _scatter(self, a):
-        """Global rows on rank 0 -> this rank's rows."""
-        if self._comm is None:
-            return a
-        if self._comm.rank == 0:
-            bounds = np.cumsum([0] + self._counts())
-            a = [a[b0:b1] for b0, b1 in zip(bounds[:-1], bounds[1:])]
-        else:
-            self._counts()
-        return self._comm.scatter(a, root=0)
+        return self._rows.scatter(a)
 
     def _bcast(self, obj):
-        return obj if self._comm is None else self._comm.bcast(obj, root=0)
+        return self._rows.bcast(obj)
 
     # ----------------------------------------------------------- scaling
     def _balance(self):
@@ -203,24 +240,9 @@ class InterfaceNewton(Acceleration):
     # ---------------------------------------------------------- assembled
     def _build_jacobian(self, key):
         t0 = _time.perf_counter()
-        counts = self._counts()
-        N = int(sum(counts))
-        rank = 0 if self._comm is None else self._comm.rank
-        start = int(sum(counts[:rank]))
-        n = self.layout.size
-        scale = self._scale                             # physical = scale * scaled
-        root = rank == 0
-        J = np.empty((N, N)) if root else None
-        for j0 in range(0, N, self.block_size):
-            j1 = min(N, j0 + self.block_size)
-            V = np.zeros((n, j1 - j0))
-            mine = np.arange(max(j0, start), min(j1, start + n))
-            V[mine - start, mine - j0] = scale[mine - start]   # scaled unit vectors
-            JV = self.scheme.homogeneous_sweep(V)
-            JV /= scale[:, None]
-            block = self._gather(JV)
-            if root:
-                J[:, j0:j1] = block
+        J = assemble_jacobian(self.scheme, self._scale, self.block_size)
+        N = self._rows.total
+        root = J is not None
         lu = None
         if root:
             from scipy.linalg import lu_factor
@@ -246,7 +268,7 @@ class InterfaceNewton(Acceleration):
         if lu is not None:
             from scipy.linalg import lu_solve
             d = lu_solve(lu, rhat, check_finite=False)
-        self._last_used = int(sum(self._counts()))
+        self._last_used = self._rows.total
         return self._scatter(d) * scale
 
     # -------------------------------------------------------- matrix-free
@@ -316,8 +338,9 @@ class InterfaceNewton(Acceleration):
         """GMRES on (I - QQᵀ) Â e = b (Â = I - J scaled); returns the pairs
         (v, Â v) of every product it made."""
         from petsc4py import PETSc
-        comm = PETSc.COMM_SELF if self._comm is None else PETSc.Comm(self._comm)
-        n, N = self.layout.size, int(sum(self._counts()))
+        c = self._rows.comm
+        comm = PETSc.COMM_SELF if c is None else PETSc.Comm(c)
+        n, N = self.layout.size, self._rows.total
         pairs_v, pairs_av = [], []
         scheme, reducer = self.scheme, self.reducer
         Q = st["Q"]
