@@ -81,6 +81,21 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_stability(args) -> int:
+    """The interface spectrum of every transmission x scheme (partitioned/stability.py)."""
+    from mpi4py import MPI
+    from partitioned import stability
+    from partitioned.build import build_problem
+    cfg, scene = _load(args)
+    outdir = Path(args.output or Path(cfg["output"]["directory"]) / "stability")
+    problem = build_problem(cfg, scene)
+    rows = stability.analyse(cfg, problem, schemes=args.schemes)
+    if MPI.COMM_WORLD.rank == 0:
+        print(stability.write_report(rows, outdir, cfg["scene"]["name"]))
+        print(f"written: {outdir}/stability.md, stability.json, stability.png, spectrum_*.csv")
+    return 0
+
+
 def cmd_verify(args) -> int:
     from partitioned import verify
     verify.run(Path(args.output), args.levels, args.physics or verify.PHYSICS, args.modes or verify.MODES)
@@ -108,6 +123,13 @@ def main(argv=None) -> int:
                    help="e.g. serial/iqn-ils parallel/constant:0.3 (default: all six)")
     p.add_argument("--output", help="directory (default: <output.directory>/compare)")
     p.set_defaults(func=cmd_compare)
+    p = sub.add_parser("stability", help="interface spectrum per transmission x scheme, "
+                       "stability discs of constant relaxation: table and plots")
+    _config_args(p)
+    p.add_argument("--schemes", nargs="*", choices=("serial", "parallel"),
+                   default=["serial", "parallel"])
+    p.add_argument("--output", help="directory (default: <output.directory>/stability)")
+    p.set_defaults(func=cmd_stability)
     p = sub.add_parser("verify", help="convergence studies of every subsolver: tables and plots")
     p.add_argument("--output", default="results/verify")
     p.add_argument("--levels", type=int, default=4)

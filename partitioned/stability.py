@@ -4,12 +4,24 @@ Every step of a scene is linear, so one Gauss-Seidel (serial) or Jacobi
 (parallel) sweep is an affine map x -> J x + g of the interface vector, and
 its spectrum decides the plain fixed-point iteration: constant relaxation
 x <- x + omega (G(x) - x) converges if and only if |1 + omega (lambda - 1)|
-< 1 for every eigenvalue lambda of J. :func:`interface_jacobian` probes J
-column by column (one sweep per interface entry: small scenes only);
-:func:`dominant_eigenvalue` estimates its largest eigenvalue by power
-iteration (a few dozen sweeps, any size).
+< 1 for every eigenvalue lambda of J, i.e. every eigenvalue lies in the disc
+of centre 1 - 1/omega and radius 1/omega (the "stability disc" of constant
+relaxation; it passes through lambda = 1 and grows as omega shrinks).
+
+J v is one sweep of the participants' homogeneous passes
+(:meth:`couplers.CouplingScheme.homogeneous_sweep`: exact, the map is
+affine). :func:`interface_jacobian` assembles J from blocks of unit vectors
+(multi-right-hand-side solves, as the interface Newton does; any number of
+processes), :func:`dominant_eigenvalue` estimates the largest eigenvalue by
+power iteration (a few dozen sweeps). :func:`analyse` computes the whole
+spectrum of every transmission x scheme a config allows, :func:`write_report`
+prints and plots it (``partitioned stability CONFIG``).
 """
 from __future__ import annotations
+
+import json
+import time as _time
+from pathlib import Path
 
 import numpy as np
 
@@ -34,38 +46,27 @@ class Sweep:
         self.offsets = np.concatenate([[0], np.cumsum(list(self.sizes.values()))])
         self.scale = np.concatenate([np.full(n, _PROBE[FIELD_KIND[f]])
                                      for f, n in self.sizes.items()])
-        self.g0 = self._raw(np.zeros(self.offsets[-1]))
-
-    def _raw(self, x):
-        data = dict(self.base)
-        data.update({f: x[self.offsets[i]:self.offsets[i + 1]] for i, f in enumerate(self.fields)})
-        for group in self.scheme.order:
-            outs = {}
-            for name in group:
-                p = self.by_name[name]
-                outs.update(p({k: data[k] for k in p.reads}))
-            data.update(outs)
-        return np.concatenate([data[f] for f in self.fields])
 
     def jacobian_action(self, v):
-        """(scaled) J v."""
-        return (self._raw(v * self.scale) - self.g0) / self.scale
+        """(scaled) J v, by one homogeneous sweep."""
+        return self.scheme.homogeneous_sweep((v * self.scale)[:, None])[:, 0] / self.scale
 
     @property
     def size(self) -> int:
         return int(self.offsets[-1])
 
 
-def interface_jacobian(solver, t: float):
+def interface_jacobian(solver, t: float = 0.0, block_size: int = 400):
     """J (similarity-scaled by the probe sizes, which leaves its spectrum
-    unchanged) of one sweep at time t, and the field sizes. One process."""
+    unchanged) of one sweep, and the global field sizes. J is the same at
+    every t (linear physics); it is assembled from homogeneous sweeps of
+    ``block_size`` unit vectors at once. On rank 0 (None on the others)."""
+    from couplers.newton import assemble_jacobian
     sweep = Sweep(solver, t)
-    J = np.empty((sweep.size, sweep.size))
-    for j in range(sweep.size):
-        e = np.zeros(sweep.size)
-        e[j] = 1.0
-        J[:, j] = sweep.jacobian_action(e)
-    return J, sweep.sizes
+    J = assemble_jacobian(solver.scheme, sweep.scale, block_size)
+    comm = solver.problem.comm
+    sizes = {f: comm.allreduce(n) for f, n in sweep.sizes.items()}
+    return J, sizes
 
 
 def dominant_eigenvalue(solver, t: float, iterations: int = 40, seed: int = 0) -> complex:
@@ -110,3 +111,146 @@ def best_omega(eigenvalues, samples: int = 400) -> tuple[float, float]:
     rho = [contraction(eigenvalues, w) for w in grid]
     k = int(np.argmin(rho))
     return float(grid[k]), float(rho[k])
+
+
+# ------------------------------------------------------------ the report
+def transmission_variants(cfg: dict) -> list:
+    """``(label, config)`` for every transmission the config schema knows:
+    one variant per choice (the same on every interface that offers it).
+    Today the schema has no transmission option and the one transmission is
+    the Dirichlet-Neumann split of DESIGN.md section 2."""
+    from partitioned import config as C
+    schema = getattr(C, "TRANSMISSION_SCHEMA", None)
+    if not schema or "transmission" not in cfg["solver"]:
+        return [("dirichlet-neumann", cfg)]
+    import copy
+    choices = []
+    for key in schema.values():
+        for c in key.choices or ():
+            if c not in choices:
+                choices.append(c)
+    out = []
+    for c in choices:
+        v = copy.deepcopy(cfg)
+        v["solver"]["transmission"].update({k: c for k, key in schema.items()
+                                            if c in (key.choices or ())})
+        out.append((c, v))
+    return out
+
+
+def analyse(cfg: dict, problem, schemes=("serial", "parallel"), transmissions=None) -> list:
+    """The interface spectrum of every transmission x scheme: one dict per
+    pair with the eigenvalues (rank 0; None elsewhere), the dominant one, the
+    spectral radius, the largest stable and the best constant omega with its
+    contraction, and the seconds spent."""
+    from partitioned import compare
+    from partitioned.timeloop import make_solver
+    comm = problem.comm
+    initial = compare.InitialState(problem)
+    rows = []
+    for label, tcfg in (transmissions or transmission_variants(cfg)):
+        for scheme in schemes:
+            t0 = _time.perf_counter()
+            solver = make_solver(compare.variant_config(tcfg, "partitioned", scheme), problem, None)
+            J, sizes = interface_jacobian(solver, tcfg["time"]["dt"])
+            t_build = _time.perf_counter() - t0
+            row = {"transmission": label, "scheme": scheme, "size": int(sum(sizes.values())),
+                   "fields": sizes, "eigenvalues": None}
+            if comm.rank == 0:
+                lam = np.linalg.eigvals(J)
+                del J
+                k = int(np.argmax(np.abs(lam)))
+                w_max = largest_stable_omega(lam)
+                w_best, rho_best = best_omega(lam)
+                row.update(eigenvalues=lam, dominant=complex(lam[k]), spectral_radius=float(abs(lam[k])),
+                           omega_max=w_max, omega_best=w_best, contraction_best=rho_best,
+                           min_real=float(lam.real.min()), max_real=float(lam.real.max()))
+            row["seconds_jacobian"] = t_build
+            row["seconds_total"] = _time.perf_counter() - t0
+            rows.append(row)
+            initial.restore()
+    return rows
+
+
+def _disc(ax, omega, **kw):
+    """The stability disc of constant relaxation omega: |1 + omega (l - 1)| < 1."""
+    import matplotlib.patches as mpatches
+    ax.add_patch(mpatches.Circle((1.0 - 1.0 / omega, 0.0), 1.0 / omega, fill=False, **kw))
+
+
+def plot_spectra(rows, path: Path, title: str):
+    """One column per transmission x scheme: the whole spectrum with the
+    stability disc of the largest stable omega, and a zoom on the unit disc
+    (omega = 1, the plain fixed-point iteration)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    n = len(rows)
+    fig, axes = plt.subplots(2, n, figsize=(4.6 * n, 8.4), squeeze=False)
+    for j, r in enumerate(rows):
+        lam = r["eigenvalues"]
+        for i, ax in enumerate(axes[:, j]):
+            ax.plot(lam.real, lam.imag, ".", ms=3, color="C0", label=f"eigenvalues of J ({lam.size})")
+            ax.axvline(1.0, color="0.6", lw=0.8, ls=":")
+            _disc(ax, 1.0, color="k", lw=1.0, ls="--", label="ω = 1 (plain iteration)")
+            if r["omega_max"] > 0:
+                _disc(ax, r["omega_max"], color="C3", lw=1.2,
+                      label=f"ω_max = {r['omega_max']:.3g}")
+            ax.set_xlabel("Re λ")
+            ax.set_ylabel("Im λ")
+            ax.grid(alpha=0.3)
+            if i == 0:
+                lo, hi = min(lam.real.min(), -1.5), max(lam.real.max(), 1.5)
+                pad = 0.08 * (hi - lo)
+                ax.set_xlim(lo - pad, hi + pad)
+                im = max(np.abs(lam.imag).max(), 0.5 * (hi - lo))
+                ax.set_ylim(-im, im)
+                ax.set_title(f"{r['transmission']}, {r['scheme']}\n"
+                             f"dominant {r['dominant'].real:.4g}{r['dominant'].imag:+.3g}i", fontsize=9)
+                ax.legend(fontsize=7, loc="best")
+            else:
+                ax.set_xlim(-2.5, 2.5)
+                ax.set_ylim(-2.5, 2.5)
+                ax.set_aspect("equal")
+                inside = int(np.sum(np.abs(lam) < 1.0))
+                ax.set_title(f"zoom: {inside} of {lam.size} inside the unit disc; best ω "
+                             f"{r['omega_best']:.3g} contracts by {r['contraction_best']:.6f}", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_report(rows, outdir: Path, title: str) -> str:
+    """Rank 0: ``stability.md`` (printed text), ``stability.json``, one
+    ``spectrum_<transmission>_<scheme>.csv`` (Re, Im) per pair and
+    ``stability.png``; returns the markdown."""
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    lines = [f"# Interface spectrum: {title}", "",
+             "Eigenvalues λ of the Jacobian J of one coupling sweep (the same in every step). "
+             "Constant relaxation ω converges iff every λ lies in the disc |1 + ω(λ − 1)| < 1; "
+             "the plain iteration (ω = 1) iff every |λ| < 1. Interface Newton solves with I − J "
+             "and converges in one update whatever the spectrum.", "",
+             "| transmission | scheme | size | dominant λ | spectral radius | Re λ range | "
+             "largest stable ω | best ω | its contraction | J + eig [s] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    summary = []
+    for r in rows:
+        d = r["dominant"]
+        lines.append(f"| {r['transmission']} | {r['scheme']} | {r['size']} | {d.real:.4g}{d.imag:+.3g}i | "
+                     f"{r['spectral_radius']:.4g} | [{r['min_real']:.4g}, {r['max_real']:.4g}] | "
+                     f"{r['omega_max']:.3g} | {r['omega_best']:.3g} | {r['contraction_best']:.6f} | "
+                     f"{r['seconds_total']:.1f} |")
+        name = f"spectrum_{r['transmission']}_{r['scheme']}.csv"
+        np.savetxt(outdir / name, np.column_stack([r["eigenvalues"].real, r["eigenvalues"].imag]),
+                   delimiter=",", header="re,im", comments="")
+        summary.append({k: (str(v) if isinstance(v, complex) else v) for k, v in r.items()
+                        if k != "eigenvalues"})
+    png = plot_spectra(rows, outdir / "stability.png", title)
+    lines += ["", f"Figure: `{png.name}`; eigenvalues: `spectrum_<transmission>_<scheme>.csv`."]
+    text = "\n".join(lines) + "\n"
+    (outdir / "stability.md").write_text(text)
+    (outdir / "stability.json").write_text(json.dumps(summary, indent=1))
+    return text
