@@ -1,0 +1,199 @@
+"""Interface Newton (couplers/newton.py) on small algebraic coupled systems.
+
+The systems of tests/test_couplers.py (affine participants, physical scales
+1e-6 m/s against 1e3 Pa) are given their homogeneous passes (the same
+blocks without the right-hand side); their fixed point is the solution of
+one dense linear system solved here with numpy, independently of the code
+under test. The FEM side (the subsolvers' homogeneous passes, the scenes at
+the seed's parameters, mpirun) is in tests/test_equivalence.py.
+"""
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+from couplers import Convergence, CouplingScheme, Participant, make_acceleration
+from couplers.newton import InterfaceNewton, assemble_jacobian
+from partitioned.config import ConfigError, load_config
+from test_couplers import (SCALES2, SCALES3, SCALES4, SIZES2, SIZES3, SIZES4, SPEC2, SPEC3,
+                           SPEC4, SELF, random_system, rel_err)
+
+SYSTEMS = {2: (SPEC2, SIZES2, SCALES2), 3: (SPEC3, SIZES3, SCALES3), 4: (SPEC4, SIZES4, SCALES4)}
+
+
+def homogeneous_fn(system, reads, writes):
+    """The participant's linear part: its blocks applied to m directions."""
+    def homogeneous(data, at):
+        out = {}
+        for w in writes:
+            m = next(iter(data.values())).shape[1]
+            z = np.zeros((system.sizes[w], m))
+            for r in reads:
+                if (w, r) in system.blocks:
+                    z += (system.scales[w] / system.scales[r]) * (system.blocks[(w, r)] @ data[r])
+            out[w] = z
+        return out
+    return homogeneous
+
+
+def newton_scheme(system, kind, acc, conv=None):
+    parts = system.participants()
+    for p in parts:
+        p.homogeneous = homogeneous_fn(system, p.reads, p.writes)
+    conv = conv or Convergence(relative=1e-10, absolute=0.0, max_iterations=20)
+    return CouplingScheme(parts, kind=kind, acceleration=acc, convergence=conv, comm=SELF,
+                          initial=system.initial())
+
+
+def unstable(n_part, seed=11):
+    """A system whose plain iteration diverges violently: the assembled
+    non-dimensional operator has spectral norm 30, a serial sweep up to ~900
+    (the default cns map has a dominant eigenvalue near -2900). Far stronger
+    operators make the sweep itself inexact: its round-off, eps ||J|| ||x||,
+    then exceeds a 1e-10 coupling tolerance and Newton needs a second
+    (round-off) correction."""
+    return random_system(*SYSTEMS[n_part], strength=30.0, seed=seed, time_varying=True)
+
+
+@pytest.mark.parametrize("jacobian", ["assembled", "matrix-free"])
+@pytest.mark.parametrize("kind", ["serial", "parallel"])
+@pytest.mark.parametrize("n_part", [2, 3, 4])
+def test_one_newton_update_per_step(jacobian, kind, n_part):
+    system = unstable(n_part)
+    sch = newton_scheme(system, kind, InterfaceNewton(jacobian=jacobian))
+    for step, t in enumerate([0.3, 0.6, 0.9, 1.2]):
+        rep = sch.advance(step, t)
+        # the map is affine: a residual, one exact update, the confirming sweep
+        assert rep.converged and rep.iterations == 2, (step, rep.iterations, rep.residuals)
+        # Tolerance: the update solves (I - J) d = r to round-off times
+        # cond(I - J) (~1e3 here: ||J|| <= 900, I - J has no eigenvalue near 0
+        # for a random operator), i.e. ~1e-13 relative, and the sweep confirms it
+        # below 1e-10 per field; 1e-8 on the fields leaves that factor 100 and
+        # still fails for any wrong fixed point (O(1) errors).
+        err = rel_err(sch.values, system.exact(t))
+        assert max(err.values()) < 1e-8, err
+    if jacobian == "assembled":   # built once, in the first step, and reported there
+        assert sch.acceleration.setup_time > 0 and rep.setup_time == 0.0
+
+
+@pytest.mark.parametrize("kind", ["serial", "parallel"])
+def test_homogeneous_sweep_is_the_linear_part_of_a_sweep(kind):
+    """J v from the homogeneous passes equals H(x + v) - H(x) of real sweeps
+    (the map is affine, so this difference is exact up to round-off)."""
+    system = unstable(4, seed=3)
+    sch = newton_scheme(system, kind, InterfaceNewton())
+    lay = sch.layout
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal(lay.size) * lay.expand({f: system.scales[f] for f in lay.fields})
+    V = rng.standard_normal((lay.size, 3)) * lay.expand({f: system.scales[f] for f in lay.fields})[:, None]
+    JV = sch.homogeneous_sweep(V)
+    h = lambda y: lay.pack(sch._evaluate(y, 0, 0, {}))  # noqa: E731
+    for j in range(3):
+        fd = h(x + V[:, j]) - h(x)
+        # round-off of two sweeps of size ||H(x)|| ~ 900 ||x||: 1e-11 relative
+        # to the field's size is far above it and far below any wrong block
+        for f in lay.fields:
+            s = lay.slices[f]
+            assert np.linalg.norm(JV[s, j] - fd[s]) <= 1e-11 * np.linalg.norm(h(x + V[:, j])[s]) + 1e-300
+
+
+def test_assembled_jacobian_equals_the_blocks():
+    system = unstable(2, seed=5)
+    sch = newton_scheme(system, "serial", InterfaceNewton())
+    scale = sch.layout.expand({f: system.scales[f] for f in sch.layout.fields})
+    J = assemble_jacobian(sch, scale, block_size=7)   # several blocks, a ragged last one
+    M, idx = system.mhat()
+    # the serial sweep on x = p: vf = A_vp p, then p = A_pv vf
+    expected = M[idx["p"], idx["vf"]] @ M[idx["vf"], idx["p"]]
+    assert J.shape == expected.shape
+    assert np.abs(J - expected).max() <= 1e-12 * np.abs(expected).max()
+
+
+def test_matrix_free_recycles_krylov_vectors_across_steps():
+    """With b(t) = b + sin(t) c the first-iteration residual of every step after
+    the first lies in span{c} mapped by (I - J)^-1's Krylov space, which the
+    store holds after step 1: later steps need no J v product at all."""
+    system = unstable(3, seed=13)
+    sch = newton_scheme(system, "serial", InterfaceNewton(jacobian="matrix-free"))
+    reps = [sch.advance(k, 0.2 * k) for k in range(6)]
+    assert reps[0].linear_columns > 10
+    assert all(r.iterations == 2 for r in reps)
+    assert all(r.linear_columns == 0 for r in reps[2:]), [r.linear_columns for r in reps]
+
+
+@pytest.mark.parametrize("jacobian", ["assembled", "matrix-free"])
+def test_restart_is_bit_identical(jacobian):
+    system = unstable(3, seed=17)
+    make = lambda: InterfaceNewton(jacobian=jacobian)  # noqa: E731
+    ref = newton_scheme(system, "serial", make())
+    reps_ref = [ref.advance(k, 0.1 * k) for k in range(4)]
+    a = newton_scheme(system, "serial", make())
+    reps = [a.advance(k, 0.1 * k) for k in range(2)]
+    b = newton_scheme(system, "serial", make())
+    b.load_state_dict(pickle.loads(pickle.dumps(a.state_dict())))
+    reps += [b.advance(k, 0.1 * k) for k in range(2, 4)]
+    assert [r.residuals for r in reps] == [r.residuals for r in reps_ref]
+    for f in ref.values:
+        assert np.array_equal(ref.values[f], b.values[f])
+
+
+def test_piecewise_linear_participant_gets_one_jacobian_per_piece():
+    """A valve q = max(beta (mean vf - theta), 0): semi-smooth Newton with one
+    Jacobian per piece; the fixed point is checked against both linear
+    systems (exactly one of them is consistent)."""
+    system = unstable(2, seed=23)
+    beta, theta = 2e-3, 0.0
+    n_vf = SIZES2["vf"]
+
+    def valve(data):
+        return {"q": np.array([max(beta * (data["vf"].mean() - theta), 0.0)])}
+
+    def valve_lin(data, at):
+        on = beta * (at["vf"].mean() - theta) > 0
+        return {"q": (beta * on) * data["vf"].mean(axis=0, keepdims=True)}
+
+    parts = system.participants()
+    for p in parts:
+        p.homogeneous = homogeneous_fn(system, p.reads, p.writes)
+    fluid = parts[0]
+    base = fluid.solve
+    fluid.reads.append("q")
+    fluid.solve = lambda d: {"vf": base(d)["vf"] + 1e-3 * d["q"][0]}
+    base_h = fluid.homogeneous
+    fluid.homogeneous = lambda d, at: {"vf": base_h(d, at)["vf"] + 1e-3 * d["q"]}
+    parts.append(Participant("valve", ["vf"], ["q"], valve, homogeneous=valve_lin,
+                             linearization_key=lambda at: bool(beta * (at["vf"].mean() - theta) > 0)))
+    init = dict(system.initial(), q=np.zeros(1))
+    sch = CouplingScheme(parts, kind="parallel", acceleration=InterfaceNewton(),
+                         convergence=Convergence(1e-10, 0.0, max_iterations=20), comm=SELF,
+                         initial=init)
+    rep = sch.advance(0, 0.0)
+    assert rep.converged and rep.iterations <= 4
+    vf, p, q = sch.values["vf"], sch.values["p"], float(sch.values["q"][0])
+    assert q == pytest.approx(max(beta * (vf.mean() - theta), 0.0), rel=1e-9, abs=1e-30)
+    # the fixed point satisfies both participants' equations (checked with numpy)
+    s = system.scales
+    vf_expect = s["vf"] * system.bhat["vf"] + (s["vf"] / s["p"]) * system.blocks[("vf", "p")] @ p + 1e-3 * q
+    p_expect = s["p"] * system.bhat["p"] + (s["p"] / s["vf"]) * system.blocks[("p", "vf")] @ vf
+    assert np.linalg.norm(vf - vf_expect) <= 1e-8 * np.linalg.norm(vf)
+    assert np.linalg.norm(p - p_expect) <= 1e-8 * np.linalg.norm(p)
+    assert len(sch.acceleration._factors) >= 1
+    assert n_vf == vf.size
+
+
+def test_bad_input_is_refused_with_a_clear_message():
+    system = unstable(2)
+    with pytest.raises(ValueError, match="homogeneous.*fluid"):
+        CouplingScheme(system.participants(), acceleration=InterfaceNewton(), comm=SELF,
+                       initial=system.initial())
+    with pytest.raises(ValueError, match="jacobian"):
+        InterfaceNewton(jacobian="finite-differences")
+    with pytest.raises(ValueError, match="do not apply"):
+        make_acceleration({"type": "interface-newton", "omega": 0.5})
+    acc = make_acceleration({"type": "interface-newton", "jacobian": "matrix-free", "gmres_rtol": 1e-9})
+    assert isinstance(acc, InterfaceNewton) and acc.jacobian == "matrix-free"
+    with pytest.raises(ConfigError, match="jacobian"):
+        load_config("configs/fluid_porous_box.toml", ["solver.acceleration.type=interface-newton",
+                                                      "solver.acceleration.jacobian=exact"])
