@@ -141,7 +141,7 @@ class InterfaceNewton(Acceleration):
 
     type_name = "interface-newton"
 
-    def __init__(self, jacobian="assembled", block_size=400, gmres_rtol=1e-12,
+    def __init__(self, jacobian="assembled", block_size=400, gmres_rtol=1e-14,
                  gmres_max_iterations=3000, max_recycled=4000):
         super().__init__(scaling="none")
         if jacobian not in JACOBIANS:
@@ -229,14 +229,6 @@ class InterfaceNewton(Acceleration):
             delta = self._matrix_free_delta(key)
         return self._x + delta
 
-    def _targets(self):
-        """Absolute target of the scaled 2-norm of the linear residual: below it
-        every field's residual is under NEWTON_MARGIN × its threshold."""
-        nxt = self.layout.field_norms(self._xt, self.reducer)
-        th = self.convergence.thresholds(nxt) if self.convergence is not None else \
-            {f: 1e-8 * nxt[f] for f in self.layout.fields}
-        return NEWTON_MARGIN * min(th[f] / self.field_scales[f] for f in self.layout.fields)
-
     # ---------------------------------------------------------- assembled
     def _build_jacobian(self, key):
         t0 = _time.perf_counter()
@@ -301,6 +293,7 @@ class InterfaceNewton(Acceleration):
         if g is not None:
             _, R, perm = qr(g, mode="economic", pivoting=True, check_finite=False)
             d = np.abs(np.diag(R))
+            # (I - J) Z = Q then holds to ~eps cond(R) (the projections' accuracy)
             k = int(np.sum(d > 1e-10 * d[0])) if d.size and d[0] > 0 else 0
             k = min(k, room)
             info = (R[:k, :k], perm[:k])
@@ -318,37 +311,66 @@ class InterfaceNewton(Acceleration):
             st["Z"] = np.hstack([st["Z"], Zn])
         return Z.shape[1] - k
 
+    def _apply(self, v, w):
+        """Â v = w ⊙ (I - J)(v / w) for scaled columns v: one homogeneous sweep."""
+        return v - self.scheme.homogeneous_sweep(v / w[:, None]) * w[:, None]
+
     def _matrix_free_delta(self, key):
+        """Projection on the recycled pairs, then (if needed) GMRES on the
+        deflated operator, repeated until the update's residual -- known
+        exactly, the map being affine -- is below the target."""
         st = self._store(key)
         w = 1.0 / self._scale
-        r = self._r * w
-        c = self._dots(st["Q"], r[:, None])[:, 0]
-        r1 = r - st["Q"] @ c
-        target = self._targets()
-        res = self.reducer.norm(r1)
+        res = self._r * w
+        d = np.zeros_like(res)
         self._last_dropped = 0
-        if res > target:
-            V, AV = self._gmres(st, r1, max(target, self.gmres_rtol * self.reducer.norm(r)), w)
-            self._last_dropped = self._append(st, V, AV)
-            c = self._dots(st["Q"], r[:, None])[:, 0]
+        for _ in range(4):
+            c = self._dots(st["Q"], res[:, None])[:, 0]   # projected least squares
+            d += st["Z"] @ c
+            res = res - st["Q"] @ c
+            atol = self._target(d / w)
+            if self.reducer.norm(res) <= atol:
+                break
+            e, V, AV = self._gmres(st, res, max(atol, self.gmres_rtol * self.reducer.norm(res)), w)
+            # GMRES solved the deflated system (I - QQᵀ) Â e = res; one more sweep
+            # gives Â e, and subtracting Z Qᵀ Â e cancels the part of Â e along
+            # Q, so the update's residual is exactly GMRES's own
+            Ae = self._apply(e[:, None], w)[:, 0]
+            h = self._dots(st["Q"], Ae[:, None])[:, 0]
+            d += e - st["Z"] @ h
+            res = res - Ae + st["Q"] @ h
+            self._last_dropped += self._append(st, np.column_stack([e, V]),
+                                               np.column_stack([Ae, AV]))
+            if self.reducer.norm(res) <= self._target(d / w):
+                break
         self._last_used = st["Q"].shape[1]
-        return (st["Z"] @ c) / w
+        return d / w
+
+    def _target(self, delta):
+        """Scaled 2-norm below which every field of the update's residual is
+        under NEWTON_MARGIN x its convergence threshold at the new iterate
+        x + delta (the fixed point can be far smaller than this iteration's
+        x̃ when the map's gain is large: thresholds are taken there)."""
+        nx = self.layout.field_norms(self._x + delta, self.reducer)
+        th = self.convergence.thresholds(nx) if self.convergence is not None else \
+            {f: 1e-8 * nx[f] for f in self.layout.fields}
+        return NEWTON_MARGIN * min(th[f] / self.field_scales[f] for f in self.layout.fields)
 
     def _gmres(self, st, b, atol, w):
-        """GMRES on (I - QQᵀ) Â e = b (Â = I - J scaled); returns the pairs
-        (v, Â v) of every product it made."""
+        """GMRES on (I - QQᵀ) Â e = b (Â = I - J scaled) from e = 0; returns e
+        and the pairs (v, Â v) of every product it made."""
         from petsc4py import PETSc
         c = self._rows.comm
         comm = PETSc.COMM_SELF if c is None else PETSc.Comm(c)
         n, N = self.layout.size, self._rows.total
         pairs_v, pairs_av = [], []
-        scheme, reducer = self.scheme, self.reducer
+        apply, reducer = self._apply, self.reducer
         Q = st["Q"]
 
         class Deflated:
             def mult(self, mat, x, y):
                 v = x.getArray(readonly=True).copy()
-                av = v - scheme.homogeneous_sweep((v / w)[:, None])[:, 0] * w
+                av = apply(v[:, None], w)[:, 0]
                 pairs_v.append(v)
                 pairs_av.append(av)
                 if Q.shape[1]:
@@ -360,6 +382,14 @@ class InterfaceNewton(Acceleration):
         ksp = PETSc.KSP().create(comm)
         ksp.setOperators(A)
         ksp.setType("gmres")
+        # classical Gram-Schmidt with refinement: the Krylov basis of an operator
+        # with cond ~ 1e6 (the default cns) loses orthogonality otherwise
+        opts = PETSc.Options()
+        key = "interface_newton_ksp_gmres_cgs_refinement_type"
+        opts[key] = "refine_always"
+        ksp.setOptionsPrefix("interface_newton_")
+        ksp.setFromOptions()
+        opts.delValue(key)
         # at most N products: beyond that GMRES only circles in round-off
         maxit = min(self.gmres_max_iterations, N - st["Q"].shape[1] + 1)
         ksp.setGMRESRestart(maxit)
@@ -371,11 +401,12 @@ class InterfaceNewton(Acceleration):
         xv.set(0.0)
         ksp.solve(bv, xv)
         self.gmres_iterations += ksp.getIterationNumber()
+        e = xv.getArray(readonly=True).copy()
         for o in (ksp, A, bv, xv):
             o.destroy()
         if not pairs_v:
-            return np.zeros((n, 0)), np.zeros((n, 0))
-        return np.column_stack(pairs_v), np.column_stack(pairs_av)
+            return e, np.zeros((n, 0)), np.zeros((n, 0))
+        return e, np.column_stack(pairs_v), np.column_stack(pairs_av)
 
     # -------------------------------------------------------------- info
     def info(self):

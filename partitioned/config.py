@@ -179,7 +179,7 @@ ACCELERATION_SCHEMA: dict[str, Key] = {
                     choices=("assembled", "matrix-free")),
     "block_size": Key((int,), 400, "interface-newton (assembled): Jacobian columns per "
                       "multi-right-hand-side solve (bounds memory)", check=_positive),
-    "gmres_rtol": Key(NUMBER, 1e-12, "interface-newton (matrix-free): GMRES relative "
+    "gmres_rtol": Key(NUMBER, 1e-14, "interface-newton (matrix-free): GMRES relative "
                       "tolerance (floor under the target set by the coupling tolerance)",
                       check=_open_unit),
     "gmres_max_iterations": Key((int,), 3000, "interface-newton (matrix-free): Krylov "

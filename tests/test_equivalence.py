@@ -145,3 +145,66 @@ def test_two_processes_give_the_serial_answer(tmp_path):
     for r in results[2]["rows"][1:]:
         assert r["status"] == "ok"
         assert all(v <= 1e-7 for k, v in r.items() if k.startswith("error_") and k != "error_quantities")
+
+
+# ------------------------------------------------ interface Newton (issue 8)
+#: the scenes above at the seed's own parameters (dt = 12.5 ms, c = 1e-6 1/Pa,
+#: gamma = 1: the configs' defaults), with only the mesh and the valve's
+#: opening pressure (so that it is open) overridden
+SEED_SCENES = {
+    "box_planar": ("configs/fluid_porous_box.toml", ["time.dt=0.0125"]),
+    "segment_axisymmetric": ("configs/spinal_segment.toml", ["geometry.refinement=-1"]),
+    "segment_3d": SCENES["segment_3d"],
+    "cns_injection_valve_open": ("configs/cns_injection.toml", [
+        "geometry.refinement=-1", "parameters.absorption_threshold=590.0"]),
+    "rigid_dura_segment": SCENES["rigid_dura_segment"],
+    "rigid_tissue_segment": SCENES["rigid_tissue_segment"],
+}
+SEED_PARAMETERS = ["time.dt=0.0125", "parameters.storage_coefficient=1e-6",
+                   "parameters.slip_rate_coefficient=1.0"]
+
+
+@pytest.fixture(scope="module", params=list(SEED_SCENES))
+def seed_scene(request):
+    path, extra = SEED_SCENES[request.param]
+    cfg = load_config(path, SEED_PARAMETERS + extra + [f"time.end_time={(STEPS + 1) * 0.0125}"])
+    problem = build_problem(cfg, Scene.from_config(cfg))
+    return request.param, cfg, problem
+
+
+def test_interface_newton_equals_monolithic_at_seed_parameters(seed_scene, capsys):
+    """Interface Newton, both Jacobians x both schemes, at the seed's parameters,
+    where the Dirichlet-Neumann map has eigenvalues down to about -4000:
+    every step converges with one Newton update (two sweeps; the valve scene
+    may take one more when the valve's linear piece changes), and matches
+    the monolithic solution.
+
+    Tolerance: converged to 1e-10 per field, as above; the iterate's error is
+    that residual amplified by ||(I - J)^-1|| (<= 1/(1 - max Re lambda) ~ 450
+    on the segment, measured with ``partitioned stability``) and by the
+    subsolvers' conditioning, but after the exact update the residual is the
+    round-off of the dense solve (~1e-13 relative, seen in the printed
+    table), so 1e-7 on the full solution vectors keeps a wide margin and
+    still fails at once for a wrong block or Jacobian (O(1) differences)."""
+    name, cfg, problem = seed_scene
+    variants = [(s, {"type": "interface-newton", "jacobian": j})
+                for s in ("serial", "parallel") for j in ("assembled", "matrix-free")]
+    runs, rows = compare.compare(cfg, problem, variants, steps=STEPS, relative_tolerance=1e-10,
+                                 max_iterations=10)
+    if cfg["physics"]["absorption_valve"]:
+        assert all(q["valve.absorption_rate_ml_per_s"] > 0 for q in runs[0].quantities)
+    with capsys.disabled():
+        if MPI.COMM_WORLD.rank == 0:
+            print(f"\n{name} (seed parameters):")
+            for r in rows[1:]:
+                errs = {k[6:]: v for k, v in r.items() if k.startswith("error_") and k != "error_quantities"}
+                print(f"  {r['method']:40s} iterations/step {r['mean_iterations']:4.1f} (max {r['max_iterations']:2d})"
+                      f"  max rel. difference {max(errs.values(), default=float('nan')):.1e}  {r['status'][:60]}")
+    for r in rows[1:]:
+        assert r["status"] == "ok", (r["method"], r["status"])
+        assert r["steps"] == STEPS
+        limit = 3 if cfg["physics"]["absorption_valve"] else 2
+        assert r["max_iterations"] <= limit, (r["method"], r["max_iterations"])
+        for key, value in r.items():
+            if key.startswith("error_") and key != "error_quantities":
+                assert value <= 1e-7, (r["method"], key, value)
