@@ -1,111 +1,210 @@
-"""Issue-4 performance figures on the default axisymmetric CNS scene.
+"""Coupling strategies on the default axisymmetric CNS scene (issues 4 and 8).
 
-Each method runs the scene from rest for ``--warmup-cycles`` cardiac cycles
-and then ``--steps`` more steps, one after the other in this process on the
-same subsolvers. Reported for the steps after the warm-up: mean/max coupling
-iterations, wall time and its ratio to the monolithic run over the same
-steps, and the difference to the monolithic solution; plus the interface
-map's dominant eigenvalue and the largest stable constant relaxation factor.
-Constant relaxation and Aitken are given that factor; a method that fails
-is reported with its error.
+The table transmission x acceleration x scheme, at the scene's parameters
+(configs/cns.toml: the seed's dt = 12.5 ms, c = 1e-6 1/Pa, gamma = 1) and
+coupling tolerance 1e-8. Every strategy the code offers *at run time* is
+enumerated: the acceleration types the config schema declares
+(``ACCELERATION_SCHEMA["type"]``; interface Newton once per Jacobian), the
+transmissions :func:`partitioned.stability.transmission_variants` knows, and
+both schemes. Each runs the scene from rest for ``--cycles`` cardiac cycles
+(default 2, the scene's own run), one method after the other in this process,
+on the same subsolvers (built and factorised once, before any timing; the
+factorisation is reported and added to every partitioned run's total).
 
-    .venv-py3.11/bin/python benchmarks/cns_coupling.py [--steps 16] [--warmup-cycles 1]
-        [--set section.key=value ...] [--output results/benchmarks/cns_coupling]
+Per method: iterations of the first step, mean/max over the steps after the
+first cycle, wall time per step after the first cycle and its ratio to the
+monolithic one, the acceleration's set-up time (interface Newton: building
+and factorising J), the whole run including set-up and its ratio to the
+monolithic run, J v products per step after the first cycle (matrix-free
+Newton), and the largest relative difference to the monolithic solution
+(per subsolver, over all steps). Constant relaxation and Aitken get the
+largest stable factor of the interface spectrum's dominant eigenvalue
+(power iteration). A method that fails is a row with its error. Rows are
+appended to ``cns_coupling.csv`` as they finish; ``cns_coupling.md`` at the
+end.
+
+    .venv-py3.11/bin/python benchmarks/cns_coupling.py [--cycles 2] [--methods serial/interface-newton(assembled) ...]
+        [--max-iterations 3000] [--set section.key=value ...] [--output results/benchmarks/cns_coupling]
 """
 from __future__ import annotations
 
 import argparse
+import copy
+import csv
 import time
 from pathlib import Path
 
 import numpy as np
+from mpi4py import MPI
 
 from partitioned import compare, stability
 from partitioned.build import build_problem
-from partitioned.config import load_config
+from partitioned.config import ACCELERATION_SCHEMA, load_config
 from partitioned.scene import Scene
 from partitioned.timeloop import make_solver, steps_of
-from partitioned.verify import write_table
 
-def run(cfg, problem, initial, n_warm, log_dir=None):
-    """(iterations per step, seconds per step, solutions) of a whole run."""
+COLUMNS = ["method", "transmission", "scheme", "acceleration", "status", "steps",
+           "first_step_iterations", "mean_iterations_after_cycle", "max_iterations_after_cycle",
+           "seconds_per_step_after_cycle", "ratio_per_step_to_monolithic", "setup_seconds",
+           "run_seconds_incl_setup", "ratio_run_to_monolithic", "jv_products_first_step",
+           "jv_products_per_step_after_cycle",
+           "max_rel_difference"]
+
+
+def strategies(cfg, omegas):
+    """(name, transmission, scheme, acceleration section) of every strategy."""
+    out = []
+    for label, tcfg in stability.transmission_variants(cfg):
+        for scheme in ("serial", "parallel"):
+            for typ in ACCELERATION_SCHEMA["type"].choices:
+                accs = []
+                if typ == "constant":
+                    accs = [("constant", {"type": typ, "omega": 0.9 * omegas[(label, scheme)]})]
+                elif typ == "aitken":
+                    w = omegas[(label, scheme)]
+                    accs = [("aitken", {"type": typ, "omega": 0.9 * w, "max_omega": w})]
+                elif typ == "interface-newton":
+                    accs = [(f"interface-newton({j})", {"type": typ, "jacobian": j})
+                            for j in ACCELERATION_SCHEMA["jacobian"].choices]
+                else:   # quasi-Newton methods: as the config sets them
+                    accs = [(typ, {"type": typ})]
+                for name, acc in accs:
+                    out.append((f"{label}/{scheme}/{name}", label, tcfg, scheme, acc))
+    return out
+
+
+def run(cfg, problem, initial, n_cycle):
+    """One whole run; returns a dict of per-step figures (or the error)."""
     initial.restore()
-    solver = make_solver(cfg, problem, log_dir)
-    its, secs, sols = [], [], []
+    t0 = time.perf_counter()
+    solver = make_solver(cfg, problem, None)
+    its, secs, sols, jv, status = [], [], [], [], "ok"
     for k, t in enumerate(steps_of(cfg)):
-        t0 = time.perf_counter()
+        t1 = time.perf_counter()
         try:
-            its.append(solver.step(k, t).iterations)
+            rep = solver.step(k, t)
         except Exception as exc:  # a failing method is a result
-            return its, secs, sols, f"step {k}: {type(exc).__name__}: {str(exc)[:160]}"
+            status = f"step {k}: {type(exc).__name__}: {str(exc)[:160]}"
+            break
         problem.advance(t)
-        secs.append(time.perf_counter() - t0)
-        if k >= n_warm:
-            sols.append({n: s.solution.x.array.copy() for n, s in problem.subsolvers.items()})
-    return its, secs, sols, "ok"
+        secs.append(time.perf_counter() - t1)
+        its.append(getattr(rep, "iterations", 1))
+        jv.append(getattr(rep, "linear_columns", 0))
+        sols.append({n: s.solution.x.array.copy() for n, s in problem.subsolvers.items()})
+    acc = getattr(getattr(solver, "scheme", None), "acceleration", None)
+    return {"its": its, "secs": secs, "sols": sols, "jv": jv, "status": status,
+            "total": time.perf_counter() - t0, "setup": float(getattr(acc, "setup_time", 0.0))}
+
+
+def max_difference(sols, ref, comm=MPI.COMM_WORLD) -> float:
+    worst = 0.0
+    for a, b in zip(sols, ref):
+        for n in b:
+            num = comm.allreduce(float(np.sum((a[n] - b[n]) ** 2)))
+            den = comm.allreduce(float(np.sum(b[n] ** 2)))
+            worst = max(worst, (num / den) ** 0.5 if den > 0 else num ** 0.5)
+    return worst
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="configs/cns.toml")
-    ap.add_argument("--steps", type=int, default=16)
-    ap.add_argument("--warmup-cycles", type=float, default=1.0)
+    ap.add_argument("--cycles", type=float, default=2.0, help="cardiac cycles per run")
+    ap.add_argument("--methods", nargs="*", help="run only these (names as in the table; "
+                    "'monolithic' always runs)")
+    ap.add_argument("--max-iterations", type=int, default=3000)
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--output", default="results/benchmarks/cns_coupling")
     args = ap.parse_args()
     cfg = load_config(args.config, args.overrides)
-    n_warm = int(round(args.warmup_cycles * cfg["time"]["cycle_period"] / cfg["time"]["dt"]))
-    cfg["time"]["end_time"] = cfg["time"]["start_time"] + (n_warm + args.steps) * cfg["time"]["dt"]
-    problem = build_problem(cfg, Scene.from_config(cfg))
-    initial = compare.InitialState(problem)
+    t = cfg["time"]
+    n_cycle = int(round(t["cycle_period"] / t["dt"]))
+    cfg["time"]["end_time"] = t["start_time"] + int(round(args.cycles * n_cycle)) * t["dt"]
+    cfg["solver"]["relative_tolerance"] = 1e-8
+    cfg["solver"]["max_iterations"] = args.max_iterations
+    cfg["solver"]["divergence_factor"] = 1e12
+    comm = MPI.COMM_WORLD
+    root = comm.rank == 0
     out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
+    if root:
+        out.mkdir(parents=True, exist_ok=True)
+    problem = build_problem(cfg, Scene.from_config(cfg))
+    t0 = time.perf_counter()
+    for sub in problem.subsolvers.values():   # shared by every partitioned run
+        sub.factorize()
+    t_factor = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+    initial = compare.InitialState(problem)
 
-    lines, omegas = [], {}
-    t1 = cfg["time"]["start_time"] + cfg["time"]["dt"]
-    for scheme in ("serial", "parallel"):
-        solver = make_solver(compare.variant_config(cfg, "partitioned", scheme), problem, None)
-        lam = stability.dominant_eigenvalue(solver, t1)
-        initial.restore()
-        omegas[scheme] = stability.largest_stable_omega([lam])
-        lines.append(f"{scheme}: dominant interface eigenvalue {lam.real:.4g}{lam.imag:+.3g}i, "
-                     f"largest stable constant omega {omegas[scheme]:.3g}")
-        print(lines[-1], flush=True)
+    omegas, lines = {}, [f"subsolver factorisation (shared, added to every partitioned run): {t_factor:.2f} s"]
+    for label, tcfg in stability.transmission_variants(cfg):
+        for scheme in ("serial", "parallel"):
+            solver = make_solver(compare.variant_config(tcfg, "partitioned", scheme), problem, None)
+            lam = stability.dominant_eigenvalue(solver, t["start_time"] + t["dt"])
+            initial.restore()
+            omegas[(label, scheme)] = stability.largest_stable_omega([lam])
+            lines.append(f"{label}/{scheme}: dominant interface eigenvalue {lam.real:.4g}{lam.imag:+.3g}i, "
+                         f"largest stable constant omega {omegas[(label, scheme)]:.3g}")
+    if root:
+        print("\n".join(lines), flush=True)
+        (out / "spectrum.txt").write_text("\n".join(lines) + "\n")
 
-    methods = [("monolithic", compare.variant_config(cfg, "monolithic")),
-               # IQN-ILS as the config sets it (configs/cns.toml: keep every column)
-               ("serial/iqn-ils", compare.variant_config(cfg, "partitioned", "serial")),
-               ("serial/aitken", compare.variant_config(cfg, "partitioned", "serial", {
-                   "type": "aitken", "omega": 0.9 * omegas["serial"], "max_omega": omegas["serial"]})),
-               ("serial/constant", compare.variant_config(cfg, "partitioned", "serial", {
-                   "type": "constant", "omega": 0.9 * omegas["serial"]}))]
-    rows, ref = [], None
-    for name, mcfg in methods:
-        mcfg["solver"]["max_iterations"] = 3000
-        mcfg["solver"]["divergence_factor"] = 1e12
-        log = out / name.replace("/", "_") if name != "monolithic" else None
-        if log:
-            log.mkdir(exist_ok=True)
-        its, secs, sols, status = run(mcfg, problem, initial, n_warm, log)
-        after = slice(n_warm, None)
-        row = {"method": name, "status": status, "first_step_iterations": its[0] if its else 0,
-               "warmup_mean_iterations": float(np.mean(its[:n_warm])) if len(its) >= n_warm else float("nan"),
-               "mean_iterations_after_warmup": float(np.mean(its[after])) if len(its) > n_warm else float("nan"),
-               "max_iterations_after_warmup": int(max(its[after])) if len(its) > n_warm else 0,
-               "seconds_after_warmup": float(np.sum(secs[after])) if len(secs) > n_warm else float("nan"),
-               "seconds_total": float(np.sum(secs))}
-        if name == "monolithic":
-            ref = (row["seconds_after_warmup"], sols)
-        elif status == "ok":
-            row["time_ratio_to_monolithic"] = row["seconds_after_warmup"] / ref[0]
-            row["max_rel_difference"] = max(
-                float(np.linalg.norm(a[n] - b[n]) / max(np.linalg.norm(b[n]), 1e-300))
-                for a, b in zip(sols, ref[1]) for n in b)
-        rows.append(row)
-        print(row, flush=True)
-    write_table(rows, out / "cns_coupling")
-    (out / "spectrum.txt").write_text("\n".join(lines) + "\n")
-    print(f"written: {out}/cns_coupling.csv, cns_coupling.md, spectrum.txt")
+    csv_path = out / "cns_coupling.csv"
+    if root:
+        with open(csv_path, "w", newline="") as fh:
+            csv.writer(fh).writerow(COLUMNS)
+    mono = run(compare.variant_config(cfg, "monolithic"), problem, initial, n_cycle)
+    # "after the first cycle"; in a run shorter than that: after the first step
+    after = slice(n_cycle if len(mono["its"]) > n_cycle else 1, None)
+    mono_step = float(np.mean(mono["secs"][after]))
+    rows = [{"method": "monolithic", "status": mono["status"], "steps": len(mono["its"]),
+             "first_step_iterations": 1, "seconds_per_step_after_cycle": mono_step,
+             "run_seconds_incl_setup": mono["total"]}]
+    todo = strategies(cfg, omegas)
+    if args.methods:   # in the order given
+        unknown = [m for m in args.methods if m not in [s[0] for s in todo]]
+        if unknown:
+            raise SystemExit(f"unknown method(s) {unknown}; available: {[s[0] for s in todo]}")
+        todo = [next(s for s in todo if s[0] == m) for m in args.methods]
+    if root:
+        print("strategies:", ", ".join(s[0] for s in todo), flush=True)
+    for name, label, tcfg, scheme, acc in [(None,) * 5] + todo:   # None: the monolithic row
+        if name is not None:
+            mcfg = compare.variant_config(tcfg, "partitioned", scheme)
+            mcfg["solver"]["acceleration"] = {**copy.deepcopy(mcfg["solver"]["acceleration"]), **acc}
+            r = run(mcfg, problem, initial, n_cycle)
+            its = r["its"]
+            row = {"method": name, "transmission": label, "scheme": scheme, "acceleration": acc["type"]
+                   + (f"({acc['jacobian']})" if "jacobian" in acc else ""),
+                   "status": r["status"], "steps": len(its),
+                   "first_step_iterations": its[0] if its else "",
+                   "setup_seconds": r["setup"], "jv_products_first_step": r["jv"][0] if r["jv"] else ""}
+            if r["status"] == "ok":
+                total = r["total"] + t_factor
+                step = float(np.mean(r["secs"][after]))
+                row.update(mean_iterations_after_cycle=float(np.mean(its[after])),
+                           max_iterations_after_cycle=int(max(its[after])),
+                           seconds_per_step_after_cycle=step,
+                           ratio_per_step_to_monolithic=step / mono_step,
+                           run_seconds_incl_setup=total,
+                           ratio_run_to_monolithic=total / mono["total"],
+                           jv_products_per_step_after_cycle=float(np.mean(r["jv"][after])),
+                           max_rel_difference=max_difference(r["sols"], mono["sols"]))
+            rows.append(row)
+        if root:
+            with open(csv_path, "a", newline="") as fh:
+                csv.writer(fh).writerow([_fmt(rows[-1].get(c, "")) for c in COLUMNS])
+            print({k: _fmt(v) for k, v in rows[-1].items()}, flush=True)
+    if root:
+        md = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+        md += ["| " + " | ".join(_fmt(r.get(c, "")) for c in COLUMNS) + " |" for r in rows]
+        (out / "cns_coupling.md").write_text("\n".join(lines) + "\n\n" + "\n".join(md) + "\n")
+        print(f"written: {csv_path}, {out}/cns_coupling.md, spectrum.txt")
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
 
 
 if __name__ == "__main__":
