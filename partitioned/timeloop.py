@@ -77,6 +77,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
             "steps planned": len(times), "build: mesh, subsolvers, assembly [s]": t_build}
     iterations, status, t_loop = [], "completed", _time.perf_counter()
     participant_time = {}
+    setup_time = 0.0   # interface Newton: building and factorising J (couplers/newton.py)
     try:
         for k, t in enumerate(times):
             report = solver.step(k, t)
@@ -84,6 +85,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
             iterations.append(its)
             for name, seconds in getattr(report, "wall_time", {}).items():
                 participant_time[name] = participant_time.get(name, 0.0) + seconds
+            setup_time += getattr(report, "setup_time", 0.0)
             problem.advance(t)
             recorder.record({"time": t, "step": k, "iterations": its,
                              **select_quantities(problem.quantities(t), cfg["output"]["quantities"])})
@@ -104,6 +106,8 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
                          "max iterations per step": max(iterations) if iterations else 0})
             if participant_time:
                 info["wall time per participant [s]"] = participant_time
+            if setup_time:
+                info["interface Jacobian set-up (in the time loop) [s]"] = setup_time
             png = plot_quantities(recorder.path, outdir / "quantities.png", cfg["scene"]["name"])
             if png is not None:
                 info["figure"] = str(png.name)

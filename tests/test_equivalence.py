@@ -208,3 +208,41 @@ def test_interface_newton_equals_monolithic_at_seed_parameters(seed_scene, capsy
         for key, value in r.items():
             if key.startswith("error_") and key != "error_quantities":
                 assert value <= 1e-7, (r["method"], key, value)
+
+
+def test_interface_newton_on_two_processes_gives_the_serial_answer(tmp_path):
+    """Interface Newton on the axisymmetric segment at the seed's parameters,
+    mpirun -n 2 against one process: the interface vector is distributed (J
+    gathered on rank 0, Krylov vectors by rows). Quantities agree to 1e-10
+    relative (coupling converged to 1e-12; what remains is the round-off of
+    differently ordered sums, of MUMPS's parallel pivoting and of solving
+    with I - J, cond ~ 1e6 here: 1e-16 x 1e6 = 1e-10)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    path, extra = SEED_SCENES["segment_axisymmetric"]
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
+               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+    results = {}
+    for n in (1, 2):
+        out = tmp_path / f"n{n}.json"
+        cmd = ["mpirun", "--oversubscribe", "-n", str(n), sys.executable,
+               str(Path(__file__).parent / "mpi_newton.py"), path, str(out)] + SEED_PARAMETERS + extra
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        results[n] = json.loads(out.read_text())
+    assert len(results[1]["quantities"]) == 5
+    for method, serial in results[1]["quantities"].items():
+        parallel = results[2]["quantities"][method]
+        assert len(parallel) == len(serial) == 3
+        for key in serial[0]:
+            if not key.startswith(ROBUST):
+                continue
+            scale = max(abs(q[key]) for q in serial)
+            for a, b in zip(serial, parallel):
+                assert abs(a[key] - b[key]) <= 1e-10 * scale, (method, key, a[key], b[key])
+    for r in results[2]["rows"][1:]:
+        assert r["status"] == "ok", (r["method"], r["status"])
+        assert r["max_iterations"] <= 2, (r["method"], r["max_iterations"])
+        assert all(v <= 1e-7 for k, v in r.items() if k.startswith("error_") and k != "error_quantities")
