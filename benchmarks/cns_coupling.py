@@ -4,7 +4,7 @@ The table transmission x acceleration x scheme, at the scene's parameters
 (configs/cns.toml: the seed's dt = 12.5 ms, c = 1e-6 1/Pa, gamma = 1) and
 coupling tolerance 1e-8. Every strategy the code offers *at run time* is
 enumerated: the acceleration types the config schema declares
-(``ACCELERATION_SCHEMA["type"]``; interface Newton once per Jacobian), the
+(``ACCELERATION_SCHEMA``; interface Newton once per Jacobian), the
 transmissions :func:`partitioned.stability.transmission_variants` knows, and
 both schemes. Each runs the scene from rest for ``--cycles`` cardiac cycles
 (default 2, the scene's own run), one method after the other in this process,
@@ -29,7 +29,6 @@ end.
 from __future__ import annotations
 
 import argparse
-import copy
 import csv
 import time
 from pathlib import Path
@@ -56,7 +55,7 @@ def strategies(cfg, omegas):
     out = []
     for label, tcfg in stability.transmission_variants(cfg):
         for scheme in ("serial", "parallel"):
-            for typ in ACCELERATION_SCHEMA["type"].choices:
+            for typ in ACCELERATION_SCHEMA:
                 accs = []
                 if typ == "constant":
                     accs = [("constant", {"type": typ, "omega": 0.9 * omegas[(label, scheme)]})]
@@ -65,7 +64,7 @@ def strategies(cfg, omegas):
                     accs = [("aitken", {"type": typ, "omega": 0.9 * w, "max_omega": w})]
                 elif typ == "interface-newton":
                     accs = [(f"interface-newton({j})", {"type": typ, "jacobian": j})
-                            for j in ACCELERATION_SCHEMA["jacobian"].choices]
+                            for j in ACCELERATION_SCHEMA[typ]["jacobian"].choices]
                 else:   # quasi-Newton methods: as the config sets them
                     accs = [(typ, {"type": typ})]
                 for name, acc in accs:
@@ -169,8 +168,7 @@ def main():
         print("strategies:", ", ".join(s[0] for s in todo), flush=True)
     for name, label, tcfg, scheme, acc in [(None,) * 5] + todo:   # None: the monolithic row
         if name is not None:
-            mcfg = compare.variant_config(tcfg, "partitioned", scheme)
-            mcfg["solver"]["acceleration"] = {**copy.deepcopy(mcfg["solver"]["acceleration"]), **acc}
+            mcfg = compare.variant_config(tcfg, "partitioned", scheme, acc)
             r = run(mcfg, problem, initial, n_cycle)
             its = r["its"]
             row = {"method": name, "transmission": label, "scheme": scheme, "acceleration": acc["type"]

@@ -74,6 +74,11 @@ JACOBIANS = ("assembled", "matrix-free")
 NEWTON_MARGIN = 0.1
 
 
+def _max():
+    from mpi4py import MPI
+    return MPI.MAX
+
+
 class RowDistribution:
     """The packed interface vector's rows over the ranks: rank k owns the k-th
     slice of the global vector (concatenation in rank order)."""
@@ -247,7 +252,8 @@ class InterfaceNewton(Acceleration):
         if self._bcast(bad):
             raise FloatingPointError("interface-newton: I - J has non-finite LU factors")
         self._factors[key] = lu
-        dt = self.reducer.max_float(_time.perf_counter() - t0)
+        dt = _time.perf_counter() - t0
+        dt = dt if self._rows.comm is None else self._rows.comm.allreduce(dt, op=_max())
         self.step_setup_time += dt
         self.setup_time += dt
 
