@@ -198,3 +198,39 @@ def test_bad_input_is_refused_with_a_clear_message():
     with pytest.raises(ConfigError, match="jacobian"):
         load_config("configs/fluid_porous_box.toml", ["solver.acceleration.type=interface-newton",
                                                       "solver.acceleration.jacobian=exact"])
+
+
+@pytest.mark.fem
+def test_stability_subcommand_reports_the_spectrum(tmp_path):
+    """``partitioned stability`` on the box at the seed's parameters: table,
+    CSV and PNG for both schemes; its dominant eigenvalue (dense eigenvalues
+    of the block-assembled J) agrees with power iteration on single sweeps
+    (an independent path through the same participants) to 1e-6 relative
+    (40 power steps on a gap |lambda_2/lambda_1| < 0.5 converge far below
+    that), and the reported largest stable omega obeys its formula."""
+    import json
+
+    from partitioned import stability
+    from partitioned.build import build_problem
+    from partitioned.cli import main
+    from partitioned.scene import Scene
+    from partitioned.timeloop import make_solver
+    cfg_path = "configs/fluid_porous_box.toml"
+    assert main(["stability", cfg_path, "--output", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "stability.json").read_text())
+    assert [r["scheme"] for r in rows] == ["serial", "parallel"]
+    assert (tmp_path / "stability.png").stat().st_size > 10_000
+    text = (tmp_path / "stability.md").read_text()
+    assert "| dirichlet-neumann | serial |" in text and "| dirichlet-neumann | parallel |" in text
+    serial = rows[0]
+    lam = np.loadtxt(tmp_path / "spectrum_dirichlet-neumann_serial.csv", delimiter=",", skiprows=1)
+    assert lam.shape == (serial["size"], 2)
+    cfg = load_config(cfg_path, ["solver.scheme=serial"])
+    problem = build_problem(cfg, Scene.from_config(cfg))
+    power = stability.dominant_eigenvalue(make_solver(cfg, problem, None), cfg["time"]["dt"])
+    dominant = complex(serial["dominant"])
+    assert abs(power - dominant) <= 1e-6 * abs(dominant), (power, dominant)
+    assert dominant.real < -100   # the seed's parameters: violently unstable Dirichlet-Neumann
+    z = lam[:, 0] + 1j * lam[:, 1]
+    assert serial["omega_max"] == pytest.approx(float(np.min(2 * (1 - z.real) / np.abs(1 - z) ** 2)),
+                                                rel=1e-12)
