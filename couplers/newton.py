@@ -161,7 +161,7 @@ class InterfaceNewton(Acceleration):
         self.gmres_max_iterations = int(gmres_max_iterations)
         self.max_recycled = int(max_recycled)
         self.scheme = None
-        self._factors = {}        # assembled: linearisation key -> (lu, piv, scale)
+        self._factors = {}        # assembled: linearisation key -> LU of I - J (rank 0)
         self._stores = {}         # matrix-free: key -> {"Z", "Q"} (scaled, local rows)
         self.step_setup_time = 0.0
         self.setup_time = 0.0     # whole run
@@ -226,7 +226,10 @@ class InterfaceNewton(Acceleration):
     # ------------------------------------------------------------ update
     def update(self):
         if self._scale is None:
+            t0 = _time.perf_counter()
             self._balance()
+            self.step_setup_time += _time.perf_counter() - t0
+            self.setup_time += _time.perf_counter() - t0
         key = self.scheme.linearization_key()
         if self.jacobian == "assembled":
             delta = self._assembled_delta(key)
