@@ -45,7 +45,7 @@ from partitioned.timeloop import make_solver, steps_of
 COLUMNS = ["method", "transmission", "scheme", "acceleration", "status", "steps",
            "first_step_iterations", "mean_iterations_after_cycle", "max_iterations_after_cycle",
            "seconds_per_step_after_cycle", "ratio_per_step_to_monolithic", "setup_seconds",
-           "run_seconds_incl_setup", "ratio_run_to_monolithic", "jv_products_first_step",
+           "setup_sweeps_seconds", "run_seconds_incl_setup", "ratio_run_to_monolithic", "jv_products_first_step",
            "jv_products_per_step_after_cycle",
            "max_rel_difference"]
 
@@ -77,7 +77,7 @@ def run(cfg, problem, initial, n_cycle):
     initial.restore()
     t0 = time.perf_counter()
     solver = make_solver(cfg, problem, None)
-    its, secs, sols, jv, status = [], [], [], [], "ok"
+    its, secs, sols, jv, lin, status = [], [], [], [], [], "ok"
     for k, t in enumerate(steps_of(cfg)):
         t1 = time.perf_counter()
         try:
@@ -89,9 +89,10 @@ def run(cfg, problem, initial, n_cycle):
         secs.append(time.perf_counter() - t1)
         its.append(getattr(rep, "iterations", 1))
         jv.append(getattr(rep, "linear_columns", 0))
+        lin.append(getattr(rep, "linear_time", 0.0))
         sols.append({n: s.solution.x.array.copy() for n, s in problem.subsolvers.items()})
     acc = getattr(getattr(solver, "scheme", None), "acceleration", None)
-    return {"its": its, "secs": secs, "sols": sols, "jv": jv, "status": status,
+    return {"its": its, "secs": secs, "sols": sols, "jv": jv, "lin": lin, "status": status,
             "total": time.perf_counter() - t0, "setup": float(getattr(acc, "setup_time", 0.0))}
 
 
@@ -175,7 +176,9 @@ def main():
                    + (f"({acc['jacobian']})" if "jacobian" in acc else ""),
                    "status": r["status"], "steps": len(its),
                    "first_step_iterations": its[0] if its else "",
-                   "setup_seconds": r["setup"], "jv_products_first_step": r["jv"][0] if r["jv"] else ""}
+                   "setup_seconds": r["setup"], "jv_products_first_step": r["jv"][0] if r["jv"] else "",
+                   # of the set-up, the homogeneous sweeps (the rest: LU of I - J, gathers)
+                   "setup_sweeps_seconds": r["lin"][0] if r["lin"] and r["setup"] else ""}
             if r["status"] == "ok":
                 total = r["total"] + t_factor
                 step = float(np.mean(r["secs"][after]))
