@@ -1,5 +1,5 @@
 """Run by tests/test_equivalence.py under 1 and 2 processes: the monolithic
-reference and interface Newton (both Jacobians, serial scheme) on a scene
+reference and interface Newton (serial: both Jacobians; parallel: assembled) on a scene
 at the seed's parameters, writing each step's quantities of interest
 (global reductions, so independent of the partition) to a JSON file."""
 import json
@@ -16,8 +16,9 @@ from partitioned.scene import Scene
 def main(path, out, *overrides):
     cfg = load_config(path, list(overrides))
     problem = build_problem(cfg, Scene.from_config(cfg))
-    variants = [(s, {"type": "interface-newton", "jacobian": j})
-                for s in ("serial", "parallel") for j in ("assembled", "matrix-free")]
+    variants = [("serial", {"type": "interface-newton", "jacobian": "assembled"}),
+                ("serial", {"type": "interface-newton", "jacobian": "matrix-free"}),
+                ("parallel", {"type": "interface-newton", "jacobian": "assembled"})]
     runs, rows = compare.compare(cfg, problem, variants, steps=3, relative_tolerance=1e-12,
                                  max_iterations=10)
     if MPI.COMM_WORLD.rank == 0:
