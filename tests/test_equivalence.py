@@ -154,7 +154,9 @@ def test_two_processes_give_the_serial_answer(tmp_path):
 SEED_SCENES = {
     "box_planar": ("configs/fluid_porous_box.toml", ["time.dt=0.0125"]),
     "segment_axisymmetric": ("configs/spinal_segment.toml", ["geometry.refinement=-1"]),
-    "segment_3d": SCENES["segment_3d"],
+    # coarser than above: at refinement 0 the interface has 4,158 values (serial),
+    # and J of the parallel scheme twice that, too big for a test
+    "segment_3d": (SCENES["segment_3d"][0], SCENES["segment_3d"][1][1:] + ["geometry.refinement=-1"]),
     "cns_injection_valve_open": ("configs/cns_injection.toml", [
         "geometry.refinement=-1", "parameters.absorption_threshold=590.0"]),
     "rigid_dura_segment": SCENES["rigid_dura_segment"],
