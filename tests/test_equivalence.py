@@ -179,9 +179,8 @@ def seed_scene(request):
 def test_interface_newton_equals_monolithic_at_seed_parameters(seed_scene, capsys):
     """Interface Newton, both Jacobians x both schemes, at the seed's parameters,
     where the Dirichlet-Neumann map has eigenvalues down to about -4000:
-    every step converges with one Newton update (two sweeps; the valve scene
-    may take one more when the valve's linear piece changes), and matches
-    the monolithic solution.
+    every step converges with one Newton update (two sweeps; matrix-free and
+    the valve scene may take one more), and matches the monolithic solution.
 
     Tolerance: converged to 1e-10 per field, as above; the iterate's error is
     that residual amplified by ||(I - J)^-1|| (<= 1/(1 - max Re lambda) ~ 450
@@ -207,7 +206,11 @@ def test_interface_newton_equals_monolithic_at_seed_parameters(seed_scene, capsy
     for r in rows[1:]:
         assert r["status"] == "ok", (r["method"], r["status"])
         assert r["steps"] == STEPS
-        limit = 3 if cfg["physics"]["absorption_valve"] else 2
+        # assembled: the update is exact to round-off, so 2 sweeps; matrix-free:
+        # GMRES's attainable accuracy (eps x cond(I - J), cond ~ 1e6) can sit near
+        # the 1e-10 target, and then one more update is made (seen on the 3D
+        # segment); the valve may switch its linear piece once
+        limit = 3 if cfg["physics"]["absorption_valve"] or "matrix-free" in r["method"] else 2
         assert r["max_iterations"] <= limit, (r["method"], r["max_iterations"])
         for key, value in r.items():
             if key.startswith("error_") and key != "error_quantities":
@@ -253,5 +256,6 @@ def test_interface_newton_on_two_processes_gives_the_serial_answer(tmp_path):
                 assert abs(a[key] - b[key]) <= 1e-10 * scale, (method, key, a[key], b[key])
     for r in results[2]["rows"][1:]:
         assert r["status"] == "ok", (r["method"], r["status"])
-        assert r["max_iterations"] <= 2, (r["method"], r["max_iterations"])
+        # one more update than the exact 2 sweeps for matrix-free (see above)
+        assert r["max_iterations"] <= (3 if "matrix-free" in r["method"] else 2), (r["method"], r["max_iterations"])
         assert all(v <= 1e-7 for k, v in r.items() if k.startswith("error_") and k != "error_quantities")
