@@ -65,8 +65,11 @@ def strategies(cfg, omegas):
                 elif typ == "interface-newton":
                     accs = [(f"interface-newton({j})", {"type": typ, "jacobian": j})
                             for j in ACCELERATION_SCHEMA[typ]["jacobian"].choices]
-                else:   # quasi-Newton methods: as the config sets them
-                    accs = [(typ, {"type": typ})]
+                else:   # quasi-Newton methods keep every column (the map never changes)
+                    keep = {"omega": 5e-4, "reuse": 1000, "max_columns": 5000,
+                            "filter_threshold": 1e-8, "scaling": "frozen"}
+                    accs = [(typ, {"type": typ, **{k: v for k, v in keep.items()
+                                                   if k in ACCELERATION_SCHEMA[typ]}})]
                 for name, acc in accs:
                     out.append((f"{label}/{scheme}/{name}", label, tcfg, scheme, acc))
     return out
