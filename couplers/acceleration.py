@@ -677,6 +677,8 @@ ACCELERATIONS = {
     "iqn-ils": IQNILS,
     "iqn-imvj": IQNIMVJ,
 }
+from .newton import InterfaceNewton  # noqa: E402  (a subclass of Acceleration, defined above)
+ACCELERATIONS["interface-newton"] = InterfaceNewton
 
 
 def keys_of(kind: str) -> list:

@@ -114,15 +114,32 @@ def cmd_study(args) -> int:
 
 
 def cmd_stability(args) -> int:
+    """How the coupling behaves on this scene: the interface spectrum of every
+    transmission x scheme (partitioned/stability.py), then the one-parameter
+    sweep into stiff and extreme cases (partitioned/sweeps.py); with
+    ``--robin-weights`` only the spectral radius over a range of Robin weights
+    (partitioned/robin.py)."""
     from mpi4py import MPI
-    from partitioned import sweeps
-    cfg, _ = _load(args)  # checked before any meshing
+    from partitioned import stability, sweeps
+    from partitioned.build import build_problem
+    cfg, scene = _load(args)  # checked before any meshing
     outdir = Path(args.output or Path(cfg["output"]["directory"]) / "stability")
-    keep = (lambda name: any(p in name for p in args.strategies)) if args.strategies else None
-    rows = sweeps.run(args.config, args.overrides, outdir, steps=args.steps,
-                      max_iterations=args.max_iterations, only=args.only, strategy_filter=keep)
-    if MPI.COMM_WORLD.rank == 0:
-        print(f"written: {outdir}/sweep.csv, sweep.md, sweep.png ({len(rows)} rows)")
+    if args.robin_weights:
+        from partitioned import robin
+        for scheme in args.schemes:
+            robin.robin_weights_report(cfg, build_problem(cfg, scene), scheme, args.factors)
+        return 0
+    if not args.no_spectrum:
+        rows = stability.analyse(cfg, build_problem(cfg, scene), schemes=args.schemes)
+        if MPI.COMM_WORLD.rank == 0:
+            print(stability.write_report(rows, outdir, cfg["scene"]["name"]))
+            print(f"written: {outdir}/stability.md, stability.json, stability.png, spectrum_*.csv")
+    if not args.no_sweep:
+        keep = (lambda name: any(p in name for p in args.strategies)) if args.strategies else None
+        rows = sweeps.run(args.config, args.overrides, outdir, steps=args.steps,
+                          max_iterations=args.max_iterations, only=args.only, strategy_filter=keep)
+        if MPI.COMM_WORLD.rank == 0:
+            print(f"written: {outdir}/sweep.csv, sweep.md, sweep.png ({len(rows)} rows)")
     return 0
 
 
@@ -173,9 +190,18 @@ def main(argv=None) -> int:
                    help="strategies whose name contains one of these (default: all)")
     p.add_argument("--output", help="directory (default: <output.directory>/study)")
     p.set_defaults(func=cmd_study)
-    p = sub.add_parser("stability", help="stiff and extreme cases: one-parameter sweep, "
-                       "monolithic and every coupling strategy (CSV, markdown, PNG)")
+    p = sub.add_parser("stability", help="interface spectrum per transmission x scheme with the "
+                       "stability discs of constant relaxation, then a one-parameter sweep of stiff "
+                       "and extreme cases, monolithic and every coupling strategy (CSV, markdown, PNG)")
     _config_args(p)
+    p.add_argument("--schemes", nargs="*", choices=("serial", "parallel"),
+                   default=["serial", "parallel"], help="spectrum and Robin weights: schemes")
+    p.add_argument("--no-spectrum", action="store_true", help="skip the interface spectrum")
+    p.add_argument("--no-sweep", action="store_true", help="skip the parameter sweep")
+    p.add_argument("--robin-weights", action="store_true",
+                   help="only: the spectral radius over a range of Robin weights, and the best")
+    p.add_argument("--factors", type=float, nargs="*", metavar="F",
+                   help="--robin-weights: weights to try, as multiples of the default")
     p.add_argument("--steps", type=int, default=3, help="steps per case (default 3)")
     p.add_argument("--max-iterations", type=int, default=None,
                    help="iteration cap per step (default 500)")

@@ -243,6 +243,20 @@ ACCELERATION_SCHEMA: dict[str, dict[str, Key]] = {
                        choices=("none", "RS-LS")),
         "chunk_size": Key((int,), 8, "RS-LS: steps between restarts", check=_positive),
     },
+    # interface Newton (couplers/newton.py); its scaling is its own (balanced J blocks)
+    "interface-newton": {
+        "jacobian": Key((str,), "assembled", "J built once per dt and LU-factorised, or GMRES "
+                        "with J v products and Krylov vectors recycled across steps",
+                        choices=("assembled", "matrix-free")),
+        "block_size": Key((int,), 400, "assembled: Jacobian columns per multi-right-hand-side "
+                          "solve (bounds memory)", check=_positive),
+        "gmres_rtol": Key(NUMBER, 1e-14, "matrix-free: GMRES relative tolerance (a floor under "
+                          "the target set by the coupling tolerance)", check=_open_unit),
+        "gmres_max_iterations": Key((int,), 3000, "matrix-free: Krylov iterations per update "
+                                    "(no restart)", check=_positive),
+        "max_recycled": Key((int,), 4000, "matrix-free: cap on the Krylov pairs recycled "
+                            "across steps", check=_positive),
+    },
 }
 ACCELERATION_TYPE = Key((str,), "iqn-ils", "acceleration", choices=tuple(ACCELERATION_SCHEMA))
 

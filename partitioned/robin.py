@@ -53,7 +53,6 @@ support as foundation:
 from __future__ import annotations
 
 import copy
-import math
 
 import numpy as np
 
@@ -255,27 +254,3 @@ def robin_weights_report(cfg, problem, scheme="serial", factors=None, echo=print
         echo(f"best alpha_{interface} = {b['alpha']:.4g} Pa s/m ({b['factor']:g} x default): "
              f"spectral radius {b['radius']:.6g}")
     return best
-
-
-def main(argv=None) -> int:
-    """``python -m partitioned.robin CONFIG [--set ...] [--scheme S] [--factors ...]``."""
-    import argparse
-
-    from partitioned.build import build_problem
-    from partitioned.config import load_config
-    from partitioned.scene import Scene
-    ap = argparse.ArgumentParser(prog="python -m partitioned.robin", description=robin_weights_report.__doc__)
-    ap.add_argument("config")
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
-    ap.add_argument("--scheme", default="serial", choices=("serial", "parallel"))
-    ap.add_argument("--factors", type=float, nargs="*", help="alpha / default to try")
-    args = ap.parse_args(argv)
-    cfg = load_config(args.config, args.overrides)
-    problem = build_problem(cfg, Scene.from_config(cfg))
-    robin_weights_report(cfg, problem, args.scheme, args.factors)
-    return 0
-
-
-if __name__ == "__main__":
-    import sys
-    sys.exit(main())

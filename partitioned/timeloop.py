@@ -271,6 +271,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
         last_checkpoint = done
 
     restore_sigterm = _raise_on_sigterm()
+    setup_time = 0.0   # interface Newton: building and factorising J (couplers/newton.py)
     try:
         for k in range(first, len(times)):
             t = times[k]
@@ -279,6 +280,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
             iterations.append(its)
             for name, seconds in getattr(report, "wall_time", {}).items():
                 participant_time[name] = participant_time.get(name, 0.0) + seconds
+            setup_time += getattr(report, "setup_time", 0.0)
             problem.advance(t)
             row = {"time": t, "step": k, "iterations": its,
                    **select_quantities(problem.quantities(t), cfg["output"]["quantities"])}
@@ -337,6 +339,8 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
                                              if last_checkpoint is not None else "none")})
             if participant_time:
                 info["wall time per participant [s]"] = participant_time
+            if setup_time:
+                info["interface Jacobian set-up, this session [s]"] = setup_time
             try:
                 if recorded >= 2:  # a curve needs two points
                     png = plot_quantities(recorder.path, outdir / "quantities.png", cfg["scene"]["name"])

@@ -218,3 +218,119 @@ def test_two_processes_give_the_serial_answer_with_robin(tmp_path):
         for r in res["rows"][1:]:
             assert r["status"] == "ok", r["status"]
             assert all(v <= 1e-7 for k, v in r.items() if k.startswith("error_") and k != "error_quantities")
+
+        assert all(v <= 1e-7 for k, v in r.items() if k.startswith("error_") and k != "error_quantities")
+
+
+# ------------------------------------------------ interface Newton (issue 8)
+#: the scenes above at the seed's own parameters (dt = 12.5 ms, c = 1e-6 1/Pa,
+#: gamma = 1: the configs' defaults), with only the mesh and the valve's
+#: opening pressure (so that it is open) overridden
+SEED_SCENES = {
+    "box_planar": ("configs/fluid_porous_box.toml", ["time.dt=0.0125"]),
+    "segment_axisymmetric": ("configs/spinal_segment.toml", ["geometry.refinement=-1"]),
+    # coarser than above: at refinement 0 the interface has 4,158 values (serial),
+    # and J of the parallel scheme twice that, too big for a test
+    "segment_3d": (SCENES["segment_3d"][0], SCENES["segment_3d"][1][1:] + ["geometry.refinement=-1"]),
+    "cns_injection_valve_open": ("configs/cns_injection_1ml.toml", [
+        "protocol.kind=none", "geometry.refinement=-1", "parameters.absorption_threshold=590.0"]),
+    "rigid_dura_segment": SCENES["rigid_dura_segment"],
+    "rigid_tissue_segment": SCENES["rigid_tissue_segment"],
+}
+SEED_PARAMETERS = ["time.dt=0.0125", "parameters.storage_coefficient=1e-6",
+                   "parameters.slip_rate_coefficient=1.0"]
+
+
+@pytest.fixture(scope="module", params=list(SEED_SCENES))
+def seed_scene(request):
+    path, extra = SEED_SCENES[request.param]
+    cfg = load_config(path, SEED_PARAMETERS + extra + [f"time.end_time={(STEPS + 1) * 0.0125}"])
+    problem = build_problem(cfg, Scene.from_config(cfg))
+    return request.param, cfg, problem
+
+
+@pytest.mark.fem
+@pytest.mark.slow
+def test_interface_newton_equals_monolithic_at_seed_parameters(seed_scene, capsys):
+    """Interface Newton, both Jacobians x both schemes, at the seed's parameters,
+    where the Dirichlet-Neumann map has eigenvalues down to about -4000:
+    every step converges with one Newton update (two sweeps; matrix-free and
+    the valve scene may take one more), and matches the monolithic solution.
+
+    Tolerance: converged to 1e-10 per field, as above; the iterate's error is
+    that residual amplified by ||(I - J)^-1|| (<= 1/(1 - max Re lambda) ~ 450
+    on the segment, measured with ``partitioned stability``) and by the
+    subsolvers' conditioning, but after the exact update the residual is the
+    round-off of the dense solve (~1e-13 relative, seen in the printed
+    table), so 1e-7 on the full solution vectors keeps a wide margin and
+    still fails at once for a wrong block or Jacobian (O(1) differences)."""
+    name, cfg, problem = seed_scene
+    variants = [(s, {"type": "interface-newton", "jacobian": j})
+                for s in ("serial", "parallel") for j in ("assembled", "matrix-free")]
+    runs, rows = compare.compare(cfg, problem, variants, steps=STEPS, relative_tolerance=1e-10,
+                                 max_iterations=10)
+    if cfg["physics"]["absorption_valve"]:
+        assert all(q["valve.absorption_rate_ml_per_s"] > 0 for q in runs[0].quantities)
+    with capsys.disabled():
+        if MPI.COMM_WORLD.rank == 0:
+            print(f"\n{name} (seed parameters):")
+            for r in rows[1:]:
+                errs = {k[6:]: v for k, v in r.items() if k.startswith("error_") and k != "error_quantities"}
+                print(f"  {r['method']:40s} iterations/step {r['mean_iterations']:4.1f} (max {r['max_iterations']:2d})"
+                      f"  max rel. difference {max(errs.values(), default=float('nan')):.1e}  {r['status'][:60]}")
+    for r in rows[1:]:
+        assert r["status"] == "ok", (r["method"], r["status"])
+        assert r["steps"] == STEPS
+        # assembled: the update is exact to round-off, so 2 sweeps; matrix-free:
+        # GMRES's attainable accuracy (eps x cond(I - J), cond ~ 1e6) can sit near
+        # the 1e-10 target, and then one more update is made (seen on the 3D
+        # segment); the valve may switch its linear piece once
+        limit = 3 if cfg["physics"]["absorption_valve"] or "matrix-free" in r["method"] else 2
+        assert r["max_iterations"] <= limit, (r["method"], r["max_iterations"])
+        for key, value in r.items():
+            if key.startswith("error_") and key != "error_quantities":
+                assert value <= 1e-7, (r["method"], key, value)
+
+
+@pytest.mark.mpi
+@pytest.mark.slow
+def test_interface_newton_on_two_processes_gives_the_serial_answer(tmp_path):
+    """Interface Newton on the axisymmetric segment at the seed's parameters,
+    mpirun -n 2 against one process: the interface vector is distributed (J
+    gathered on rank 0, Krylov vectors by rows). Quantities agree to 1e-10
+    relative (coupling converged to 1e-12; what remains is the round-off of
+    differently ordered sums, of MUMPS's parallel pivoting and of solving
+    with I - J, cond ~ 1e6 here: 1e-16 x 1e6 = 1e-10). Serial scheme with
+    both Jacobians, parallel scheme with the assembled one (the parallel
+    matrix-free variant under two processes was checked by hand on the box:
+    2 iterations per step, 5e-14 from monolithic)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    path, extra = SEED_SCENES["segment_axisymmetric"]
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
+               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+    results = {}
+    for n in (1, 2):
+        out = tmp_path / f"n{n}.json"
+        cmd = ["mpirun", "--oversubscribe", "-n", str(n), sys.executable,
+               str(Path(__file__).parent / "mpi_newton.py"), path, str(out)] + SEED_PARAMETERS + extra
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        results[n] = json.loads(out.read_text())
+    assert len(results[1]["quantities"]) == 4
+    for method, serial in results[1]["quantities"].items():
+        parallel = results[2]["quantities"][method]
+        assert len(parallel) == len(serial) == 3
+        for key in serial[0]:
+            if not key.startswith(ROBUST):
+                continue
+            scale = max(abs(q[key]) for q in serial)
+            for a, b in zip(serial, parallel):
+                assert abs(a[key] - b[key]) <= 1e-10 * scale, (method, key, a[key], b[key])
+    for r in results[2]["rows"][1:]:
+        assert r["status"] == "ok", (r["method"], r["status"])
+        # one more update than the exact 2 sweeps for matrix-free (see above)
+        assert r["max_iterations"] <= (3 if "matrix-free" in r["method"] else 2), (r["method"], r["max_iterations"])
+        assert all(v <= 1e-7 for k, v in r.items() if k.startswith("error_") and k != "error_quantities")
