@@ -1,4 +1,4 @@
-"""Model parameters: the seed's Table 1 in SI units (DESIGN sec. 5 fixes).
+"""Model parameters: the seed's Table 1 in SI units (docs/model.md §3 fixes).
 
 Each entry: name -> (default, unit, symbol, description). Subsolvers take a
 plain mapping ``name -> float`` so that each is usable alone; the derived
@@ -60,7 +60,7 @@ def lame_tissue(E: float, nu: float) -> tuple[float, float]:
 
 
 def lame_dura(E: float, nu: float) -> tuple[float, float]:
-    """Plane-stress (lambda^d, mu^d) [Pa] (DESIGN sec. 5: footnote 4's nu^p is a typo)."""
+    """Plane-stress (lambda^d, mu^d) [Pa] (docs/model.md §3: footnote 4's nu^p is a typo)."""
     return E * nu / (1.0 - nu ** 2), E / (2.0 * (1.0 + nu))
 
 

@@ -7,7 +7,7 @@ periodicity and the intrathecal injections restarted from its state.
   ``protocol.max_cycles``); the last cycle is analysed and the state written
   to ``protocol.checkpoint`` together with the valve threshold
   ``p_th = max over the last cycle of the mean CSF pressure over
-  Omega^{f,absp}`` (DESIGN sec. 5) and the ICP baseline.
+  Omega^{f,absp}`` (docs/model.md §3) and the ICP baseline.
 * ``protocol.kind = "injection"``: loads that checkpoint (its time is this
   run's t = 0; the checkpoint ends on a whole cycle, so the cardiac phase is
   the same), sets the valve threshold from it and runs ``time.end_time``.

@@ -1,6 +1,6 @@
 """Quantities, figures and the report of the seed's study
 (:mod:`partitioned.physiology`): every number set beside the seed's (Li, Feng
-& Gomez, "Results") and the literature ranges of DESIGN sec. 6, plus the 0D
+& Gomez, "Results") and the literature ranges of docs/model.md §6, plus the 0D
 cross-check (compliance and absorption time constant).
 
 Conventions: flow rates [mL/s] positive caudocranial (so the seed's "peak
@@ -32,7 +32,7 @@ SEED = {
     "cord_p2p_velocity": {"C2": 7.36, "C3": 5.70, "C5": 3.94, "C6": 3.58},
     "relative_pressure": 150.0,
 }
-#: the issue's acceptance ranges / DESIGN sec. 6 (and their source)
+#: the issue's acceptance ranges / docs/model.md §6 (and their source)
 RANGES = {
     "pws": (1.19, 9.19, "in vivo range (seed, after Putluru 2025)"),
     "cord_peak_C2_mm": (0.2, 0.9, "issue 9"),
@@ -543,7 +543,7 @@ def report_physiological(res: dict) -> list[str]:
     mk = res["0D"]
     L.append(_row("Moens-Korteweg PWS of the dural tube (0D) [m/s]",
                   f"{mk['Moens-Korteweg PWS cervical [m/s]']:.2f} cervical, "
-                  f"{mk['Moens-Korteweg PWS thoracic [m/s]']:.2f} thoracic", "", "DESIGN §6: 4.5-5.5", ""))
+                  f"{mk['Moens-Korteweg PWS thoracic [m/s]']:.2f} thoracic", "", "docs/model.md §6: 4.5-5.5", ""))
     L.append(_row("0D: quasi-static share of the blood volume leaving the cranium (springs + spine vs storage)",
                   mk["quasi-static share of the blood volume leaving through the FM"], "", "", ""))
     ratio = res["stroke volume / blood stroke volume"]
@@ -566,7 +566,7 @@ def report_physiological(res: dict) -> list[str]:
     for lv, a in res["sas area"].items():
         v = a["max % change (seed's definition)"]
         seed = "≈1" if lv in ("C2", "C3", "C5", "C6", "L1", "L3") else "0.5-1"
-        L.append(_row(f"max % change of SAS area {lv}", v, seed, "0.5-1 (DESIGN §6)", _verdict(v, 0.5, 1.0)))
+        L.append(_row(f"max % change of SAS area {lv}", v, seed, "0.5-1 (docs/model.md §6)", _verdict(v, 0.5, 1.0)))
     v = res["max |pressure relative to FM| [Pa]"]
     L.append(_row("max abs(p - p_FM) along the spinal SAS [Pa]", v, "≈150", "", f"{v / SEED['relative_pressure']:.2f} × the seed's"))
     amp = [res["pressure"][k]["amplitude [Pa]"] for k in res["pressure"]]

@@ -11,7 +11,7 @@ of the Dirichlet-Neumann data,
 the tissue and the dura keep their data (``subsolvers/fluid.py``,
 :class:`~subsolvers.fluid.FluidRobinRows`). Per interface mode, with the
 impedances Z_f of the fluid and Z_s of the receiving structure, one sweep
-multiplies the error by (COUPLING_NOTES, "Robin transmission")
+multiplies the error by (docs/robin.md, "Robin transmission")
 
     rho = (alpha - Z_s) / (alpha + Z_f)                 (Sigma, tissue takes velocity)
     rho = -(Z_f / Z_s) (alpha - Z_s) / (alpha + Z_f)    (Gamma^d, dura takes force)
@@ -36,7 +36,7 @@ K_u |Sigma| dt / V^p per unit velocity:
 
 (the largest E^p of the regions present; h_Sigma is measured on the tissue
 mesh). This is the impedance of the stiff, volume-changing modes that make the
-Dirichlet-Neumann map diverge (COUPLING_NOTES: Z_t ~ K dt / h); shear-like
+Dirichlet-Neumann map diverge (docs/robin.md: Z_t ~ K dt / h); shear-like
 modes of the tissue (G ~ 500 Pa) have a far smaller impedance and contract
 only like alpha / (alpha + Z_f), which the accelerator has to handle.
 :func:`scan_weights` measures the spectral radius of the interface map over

@@ -116,9 +116,8 @@ def best_omega(eigenvalues, samples: int = 400) -> tuple[float, float]:
 # ------------------------------------------------------------ the report
 def transmission_variants(cfg: dict) -> list:
     """``(label, config)`` for every transmission the config schema knows:
-    one variant per choice (the same on every interface that offers it).
-    Today the schema has no transmission option and the one transmission is
-    the Dirichlet-Neumann split of DESIGN.md section 2."""
+    one variant per choice (the same on every interface that offers it:
+    Dirichlet-Neumann, see docs/architecture.md, and Robin, docs/robin.md)."""
     from partitioned import config as C
     schema = getattr(C, "TRANSMISSION_SCHEMA", None)
     if not schema or "transmission" not in cfg["solver"]:

@@ -65,7 +65,7 @@ FACET = {
 SIGMA = ("sigma_ventricles", "sigma_cranial", "sigma_brain_stem",
          "sigma_spinal", "sigma_truncation")
 SPINAL_LEVELS = ("C2", "C3", "C5", "C6", "T1", "T5", "T10", "L1", "L3")
-# Position below the foramen magnum [m] (DESIGN sec. 4); L2 is the injection site.
+# Position below the foramen magnum [m] (docs/model.md §1); L2 is the injection site.
 LEVEL_DEPTH = {"C2": 0.030, "C3": 0.050, "C5": 0.084, "C6": 0.101, "T1": 0.136,
                "T5": 0.225, "T10": 0.345, "L1": 0.427, "L2": 0.461, "L3": 0.496}
 

@@ -44,12 +44,12 @@ gdim components).
 
 **Pre-traction.** The rest pressure p_0 is balanced by t^pre = −p_0 n (seed
 sec. "Initial and boundary conditions"); by default every pressure is a
-deviation from p_0 (DESIGN sec. 5) and t^pre cancels with the p_0 part of t^f.
+deviation from p_0 (docs/model.md §3) and t^pre cancels with the p_0 part of t^f.
 The term ``"pre_traction"`` adds it explicitly (−p_0 × the pressure shape
 vector) for a fluid solved in absolute pressure.
 
 **Normal.** ``ufl.CellNormal`` of a facet mesh flips sign per cell and per
-process (DOLFINX_NOTES). Every stiffness term is even in n (P^n = n⊗n,
+process (docs/platform.md). Every stiffness term is even in n (P^n = n⊗n,
 P^τ = I − n⊗n, (n·d)(n·v)), so it is sign-safe. Odd quantities (a pressure
 load, the enclosed-volume change) use the outward normal
 ``n_out = sign(n·ref) n`` with a reference vector field pointing away from

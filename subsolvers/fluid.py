@@ -1,5 +1,5 @@
 """CSF subsolver: unsteady Stokes-Brinkman on Omega^f (seed eqs. CSF-COLM/COM,
-Appendix weak-CSF and coupled weak form; DESIGN sec. 2).
+Appendix weak-CSF and coupled weak form; docs/architecture.md).
 
 Unknowns x = (u^f, p^f) in the Taylor-Hood space P2 vector / P1; backward Euler
 with a fixed dt. One step solves the block rows (base.py)
@@ -18,7 +18,7 @@ physical quantities through ``c.revolution``)
       (absorption sink: + (Q^absp / V^absp)(q, chi_absp) moved to B y)
 
 which is symmetric in (u, p) ("-p div v" and "-q div u").  Pressures are
-*deviations* from the rest pressure p_0 (DESIGN sec. 5); the quantities of
+*deviations* from the rest pressure p_0 (docs/model.md §3); the quantities of
 interest and the ``absorption_pressure`` output add p_0 back (absolute Pa).
 
 Dirichlet conditions (rows of A are identity rows, rows of every B are zero):

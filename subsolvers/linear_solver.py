@@ -1,6 +1,6 @@
 """One factorisation, many back-substitutions, every failure caught.
 
-MUMPS through PETSc can fail silently (DOLFINX_NOTES: INFOG(1) < 0 and a
+MUMPS through PETSc can fail silently (docs/platform.md: INFOG(1) < 0 and a
 solution full of inf/nan with no exception), so every factorisation and every
 solve is checked here and turned into a :class:`LinearSolverError` that names
 the subsolver.

@@ -17,10 +17,10 @@ coupled weak form gives
   ``n.sigma^f.n = -p^p``: the term ``-int w . p n^f = +int p (w . n^p)`` uses
   the porous pressure itself, so it sits in A;
 * BJS: ``-int beta P_tau w . (u^f - (d - d_n)/dt)`` with
-  ``beta = gamma mu^f / sqrt(kappa)`` (DESIGN sec. 5), ``P_tau`` from
+  ``beta = gamma mu^f / sqrt(kappa)`` (docs/model.md §3), ``P_tau`` from
   :meth:`Coordinates.tangent_projector` (no cross products, which break in the
   meridian plane);
-* Darcy flux ``+int q (u^f - (d - d_n)/dt) . n^f`` (DESIGN sec. 5: the seed's
+* Darcy flux ``+int q (u^f - (d - d_n)/dt) . n^f`` (docs/model.md §3: the seed's
   d^d there means d^p);
 * Winkler supports f^W: ``-k^c d`` on sigma_cranial, ``-k^c (n x n) d`` on
   sigma_brain_stem, ``-k^s (n x n) d`` on sigma_spinal (the seed's; each

@@ -32,7 +32,7 @@ from partitioned import parameters as P
 from partitioned import tags as T
 from subsolvers.base import SubmeshData
 
-#: Spinal dural sac radius [m] and length [m] (DESIGN sec. 4)
+#: Spinal dural sac radius [m] and length [m] (docs/model.md §1)
 DURA_RADIUS = 8e-3
 DURA_LENGTH = 0.6
 

@@ -266,7 +266,7 @@ def womersley_pipe(**kw):
 
 
 def womersley_annulus(**kw):
-    """Rigid annulus 5 mm < r < 8 mm (cord / dural sac radii, DESIGN sec. 4)."""
+    """Rigid annulus 5 mm < r < 8 mm (cord / dural sac radii, docs/model.md §1)."""
     return womersley(5.0e-3, 8.0e-3, **kw)
 
 
