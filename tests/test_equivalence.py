@@ -113,11 +113,15 @@ ROBUST = ("fluid.flow_rate", "fluid.mean_pressure", "poroelastic.icp", "poroelas
           "dura.volume_change", "dura.max_radial_displacement")
 
 
-def test_two_processes_give_the_serial_answer(tmp_path):
+@pytest.mark.mpi
+@pytest.mark.parametrize("transmission", [
+    "dirichlet-neumann", pytest.param("robin", marks=pytest.mark.slow)])
+def test_two_processes_give_the_serial_answer(tmp_path, transmission):
     """The axisymmetric segment (fluid, cord, dura) under mpirun -n 2 and on
-    one process: monolithic and partitioned quantities agree to 1e-10
-    (coupling converged to 1e-12; the remaining differences are the
-    round-off of differently ordered sums and of MUMPS's parallel pivoting)."""
+    one process, with either transmission: the quantities agree to 1e-10
+    (coupling converged to 1e-12; the remaining differences are the round-off
+    of differently ordered sums and of MUMPS's parallel pivoting), and
+    partitioned = monolithic to 1e-7 on both."""
     import json
     import os
     import subprocess
@@ -130,6 +134,8 @@ def test_two_processes_give_the_serial_answer(tmp_path):
         out = tmp_path / f"n{n}.json"
         cmd = ["mpirun", "--oversubscribe", "-n", str(n), sys.executable,
                str(Path(__file__).parent / "mpi_equivalence.py"), path, str(out)] + REGIME + extra
+        if transmission == "robin":
+            cmd += ROBIN
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stderr[-3000:]
         results[n] = json.loads(out.read_text())
@@ -142,9 +148,10 @@ def test_two_processes_give_the_serial_answer(tmp_path):
             scale = max(abs(q[key]) for q in serial)
             for a, b in zip(serial, parallel):
                 assert abs(a[key] - b[key]) <= 1e-10 * scale, (method, key, a[key], b[key])
-    for r in results[2]["rows"][1:]:
-        assert r["status"] == "ok"
-        assert all(v <= 1e-7 for k, v in r.items() if k.startswith("error_") and k != "error_quantities")
+    for res in results.values():
+        for r in res["rows"][1:]:
+            assert r["status"] == "ok", r["status"]
+            assert all(v <= 1e-7 for k, v in r.items() if k.startswith("error_") and k != "error_quantities")
 
 
 # ------------------------------------------------- Robin transmission (issue 8)
@@ -182,44 +189,6 @@ def test_robin_partitioned_equals_monolithic(scene, capsys):
         for key, value in r.items():
             if key.startswith("error_") and key != "error_quantities":
                 assert value <= 1e-7, (r["method"], key, value)
-
-
-@pytest.mark.mpi
-@pytest.mark.slow
-def test_two_processes_give_the_serial_answer_with_robin(tmp_path):
-    """As test_two_processes_give_the_serial_answer, with Robin transmission on
-    Sigma and Gamma^d: mpirun -n 2 gives the one-process quantities to 1e-10
-    and the monolithic solution to 1e-7."""
-    import json
-    import os
-    import subprocess
-    import sys
-    path, extra = SCENES["segment_axisymmetric"]
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
-               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
-    results = {}
-    for n in (1, 2):
-        out = tmp_path / f"n{n}.json"
-        cmd = ["mpirun", "--oversubscribe", "-n", str(n), sys.executable,
-               str(Path(__file__).parent / "mpi_equivalence.py"), path, str(out)] + REGIME + extra + ROBIN
-        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        results[n] = json.loads(out.read_text())
-    for method, serial in results[1]["quantities"].items():
-        parallel = results[2]["quantities"][method]
-        assert len(parallel) == len(serial) == STEPS
-        for key in serial[0]:
-            if not key.startswith(ROBUST):
-                continue
-            scale = max(abs(q[key]) for q in serial)
-            for a, b in zip(serial, parallel):
-                assert abs(a[key] - b[key]) <= 1e-10 * scale, (method, key, a[key], b[key])
-    for res in results.values():
-        for r in res["rows"][1:]:
-            assert r["status"] == "ok", r["status"]
-            assert all(v <= 1e-7 for k, v in r.items() if k.startswith("error_") and k != "error_quantities")
-
-        assert all(v <= 1e-7 for k, v in r.items() if k.startswith("error_") and k != "error_quantities")
 
 
 # ------------------------------------------------ interface Newton (issue 8)
