@@ -393,14 +393,16 @@ def test_key_of_another_type_is_a_config_error_naming_the_type_and_its_keys():
     cfg = load_config("configs/spinal_segment.toml", ["solver.acceleration.type=constant"])
     assert cfg["solver"]["acceleration"] == {"type": "constant", "omega": 0.1}
     # another type on the command line: the file's keys of its own type are
-    # left out (cns.toml sets reuse, max_columns, ... for iqn-ils) ...
-    cfg = load_config("configs/cns.toml", ["solver.acceleration.type=aitken"])
+    # left out (here reuse, max_columns, ... for iqn-ils) ...
+    whole_memory = {"geometry": {"generator": "spinal_canal"}, "solver": {"acceleration": {
+        "type": "iqn-ils", "omega": 5e-4, "reuse": 1000, "max_columns": 5000, "scaling": "frozen"}}}
+    cfg = load_config(raw=whole_memory, overrides=["solver.acceleration.type=aitken"])
     assert cfg["solver"]["acceleration"] == {"type": "aitken", "omega": 5e-4, "max_omega": 1.0,
                                              "scaling": "frozen"}
     # ... but a key given for it on the command line is still checked
     with pytest.raises(ConfigError, match="reuse does not apply to acceleration type 'aitken'"):
-        load_config("configs/cns.toml", ["solver.acceleration.type=aitken",
-                                         "solver.acceleration.reuse=20"])
+        load_config(raw=whole_memory, overrides=["solver.acceleration.type=aitken",
+                                                 "solver.acceleration.reuse=20"])
 
 
 # ------------------------------------------------------------------ end to end

@@ -167,7 +167,7 @@ def test_robin_partitioned_equals_monolithic(scene, capsys):
     from partitioned import robin
     name, cfg, problem = scene
     cfg = robin.with_auto(cfg)
-    # every column kept: the map is the same in every step (as configs/cns.toml)
+    # every column kept: the map is the same in every step
     qn = {"type": "iqn-ils", "omega": 0.1, "reuse": 1000, "max_columns": 5000,
           "filter_threshold": 1e-8, "scaling": "frozen"}
     variants = [(s, qn) for s in ("serial", "parallel")]
