@@ -150,7 +150,15 @@ def analyse(cfg: dict, problem, schemes=("serial", "parallel"), transmissions=No
     for label, tcfg in (transmissions or transmission_variants(cfg)):
         for scheme in schemes:
             t0 = _time.perf_counter()
-            solver = make_solver(compare.variant_config(tcfg, "partitioned", scheme), problem, None)
+            try:
+                solver = make_solver(compare.variant_config(tcfg, "partitioned", scheme), problem, None)
+            except ValueError as exc:   # e.g. Robin's default weight undefined for c = 0
+                if label == "dirichlet-neumann":
+                    raise
+                if comm.rank == 0:
+                    print(f"{label}/{scheme}: not analysed: {exc}")
+                initial.restore()
+                continue
             J, sizes = interface_jacobian(solver, tcfg["time"]["dt"])
             t_build = _time.perf_counter() - t0
             row = {"transmission": label, "scheme": scheme, "size": int(sum(sizes.values())),

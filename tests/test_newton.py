@@ -216,9 +216,11 @@ def test_stability_subcommand_reports_the_spectrum(tmp_path):
     from partitioned.scene import Scene
     from partitioned.timeloop import make_solver
     cfg_path = "configs/fluid_porous_box.toml"
-    assert main(["stability", cfg_path, "--output", str(tmp_path)]) == 0
+    assert main(["stability", cfg_path, "--no-sweep", "--output", str(tmp_path)]) == 0
     rows = json.loads((tmp_path / "stability.json").read_text())
-    assert [r["scheme"] for r in rows] == ["serial", "parallel"]
+    # every transmission the schema offers, each with both schemes
+    assert [(r["transmission"], r["scheme"]) for r in rows] == [
+        (t, s) for t in ("dirichlet-neumann", "robin") for s in ("serial", "parallel")]
     assert (tmp_path / "stability.png").stat().st_size > 10_000
     text = (tmp_path / "stability.md").read_text()
     assert "| dirichlet-neumann | serial |" in text and "| dirichlet-neumann | parallel |" in text

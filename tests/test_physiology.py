@@ -178,6 +178,7 @@ def test_cisterns_carry_no_brinkman_term(cns_coarse):
     D.axpy(-1.0, A["open"])
     ct = sub.cell_tags
     tdim = sub.mesh.topology.dim
+    sub.mesh.topology.create_connectivity(tdim, tdim)   # DOLFINx 0.9 needs it for cells
     cells = ct.indices[ct.values == T.CELL["cisterns"]]
     allowed = set(np.asarray(dolfinx.fem.locate_dofs_topological(fl.W.sub(0), tdim, cells)).tolist())
     r0, r1 = D.getOwnershipRange()

@@ -74,7 +74,10 @@ def test_coupling_error_falls_with_tolerance_to_the_floor(result):
         ok = [r for r in rows if r["status"] == "ok"]
         converged += bool(ok)
         coupling = [r["coupling_error_fields"] for r in ok]
-        assert all(a > b for a, b in zip(coupling, coupling[1:])), (strategy["name"], coupling)
+        # falls strictly with the tolerance until it reaches round-off (an
+        # exact method, interface Newton, sits at ~1e-15 from the loosest on)
+        assert all(a > b or max(a, b) <= 1e-12 for a, b in zip(coupling, coupling[1:])), \
+            (strategy["name"], coupling)
         for r in ok:
             if r["tolerance"] <= 1e-6:
                 # coupling error <= ~1e-5 against a floor ~0.4: the total
