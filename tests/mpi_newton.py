@@ -2,30 +2,16 @@
 reference and interface Newton (serial: both Jacobians; parallel: assembled) on a scene
 at the seed's parameters, writing each step's quantities of interest
 (global reductions, so independent of the partition) to a JSON file."""
-import json
 import sys
+from pathlib import Path
 
-from mpi4py import MPI
+sys.path.insert(0, str(Path(__file__).parent))
+from mpi_equivalence import write_comparison  # noqa: E402
 
-from partitioned import compare
-from partitioned.build import build_problem
-from partitioned.config import load_config
-from partitioned.scene import Scene
-
-
-def main(path, out, *overrides):
-    cfg = load_config(path, list(overrides))
-    problem = build_problem(cfg, Scene.from_config(cfg))
-    variants = [("serial", {"type": "interface-newton", "jacobian": "assembled"}),
-                ("serial", {"type": "interface-newton", "jacobian": "matrix-free"}),
-                ("parallel", {"type": "interface-newton", "jacobian": "assembled"})]
-    runs, rows = compare.compare(cfg, problem, variants, steps=3, relative_tolerance=1e-12,
-                                 max_iterations=10)
-    if MPI.COMM_WORLD.rank == 0:
-        with open(out, "w") as f:
-            json.dump({"rows": rows, "quantities": {r.method: r.quantities for r in runs},
-                       "iterations": {r.method: r.iterations for r in runs}}, f, default=float)
-
+VARIANTS = [("serial", {"type": "interface-newton", "jacobian": "assembled"}),
+            ("serial", {"type": "interface-newton", "jacobian": "matrix-free"}),
+            ("parallel", {"type": "interface-newton", "jacobian": "assembled"})]
 
 if __name__ == "__main__":
-    main(*sys.argv[1:])
+    path, out, *overrides = sys.argv[1:]
+    write_comparison(path, out, overrides, VARIANTS, 10)
