@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from partitioned import checkpoint as ckpt
-from partitioned.build import build_problem
+from partitioned.problem_builder import build_problem
 from partitioned.config import load_config
 from partitioned.scene import Scene
 from partitioned.timeloop import make_solver
@@ -26,8 +26,8 @@ def main():
     problem = build_problem(cfg, Scene.from_config(cfg))
     solver = make_solver(cfg, problem, None)
     dt = cfg["time"]["dt"]
-    solver.step(0, dt)
-    problem.advance(dt)
+    solver.solve_step(0, dt)
+    problem.accept_step(dt)
     with tempfile.TemporaryDirectory() as d:
         out = Path(d)
         times = []

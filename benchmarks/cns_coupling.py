@@ -37,7 +37,7 @@ import numpy as np
 from mpi4py import MPI
 
 from partitioned import compare, stability
-from partitioned.build import build_problem
+from partitioned.problem_builder import build_problem
 from partitioned.config import ACCELERATION_SCHEMA, load_config
 from partitioned.scene import Scene
 from partitioned.timeloop import make_solver, steps_of
@@ -84,11 +84,11 @@ def run(cfg, problem, initial, n_cycle):
     for k, t in enumerate(steps_of(cfg)):
         t1 = time.perf_counter()
         try:
-            rep = solver.step(k, t)
+            rep = solver.solve_step(k, t)
         except Exception as exc:  # a failing method is a result
             status = f"step {k}: {type(exc).__name__}: {str(exc)[:160]}"
             break
-        problem.advance(t)
+        problem.accept_step(t)
         secs.append(time.perf_counter() - t1)
         its.append(getattr(rep, "iterations", 1))
         jv.append(getattr(rep, "linear_columns", 0))

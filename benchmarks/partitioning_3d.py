@@ -78,9 +78,9 @@ def _analyse(A, prefix: str) -> dict:
 def analysis_child(refinement: int, overrides: list[str]) -> dict:
     """Estimates only (for refinements whose factorisations do not fit)."""
     from mpi4py import MPI
-    from partitioned.build import build_mesh_of, build_problem
+    from partitioned.problem_builder import build_mesh_of, build_problem
     from partitioned.config import load_config
-    from partitioned.coupled import MonolithicSolver
+    from partitioned.monolithic import MonolithicSolver
     from partitioned.scene import Scene
     comm = MPI.COMM_WORLD
     cfg = load_config(str(CONFIG), [f"geometry.refinement={refinement}", "output.field_interval=0"] + overrides)
@@ -103,7 +103,7 @@ def analysis_child(refinement: int, overrides: list[str]) -> dict:
 
 def child(what: str, refinement: int, steps: int, overrides: list[str]) -> dict:
     from mpi4py import MPI
-    from partitioned.build import build_mesh_of, build_problem
+    from partitioned.problem_builder import build_mesh_of, build_problem
     from partitioned.config import load_config
     from partitioned.scene import Scene
     from partitioned.timeloop import make_solver, steps_of
@@ -137,8 +137,8 @@ def child(what: str, refinement: int, steps: int, overrides: list[str]) -> dict:
     out["steps"] = []
     for k, t in enumerate(times):
         t0, c0 = time.perf_counter(), time.process_time()
-        report = solver.step(k, t)
-        problem.advance(t)
+        report = solver.solve_step(k, t)
+        problem.accept_step(t)
         out["steps"].append({"step": k, "seconds": time.perf_counter() - t0,
                              "cpu_s": time.process_time() - c0,
                              "iterations": report.iterations,

@@ -11,7 +11,7 @@ import argparse
 import time
 from pathlib import Path
 
-from partitioned.build import build_problem, build_mesh_of
+from partitioned.problem_builder import build_problem, build_mesh_of
 from partitioned.config import load_config
 from partitioned.scene import Scene
 from partitioned.verify import write_table

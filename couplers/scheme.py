@@ -291,7 +291,7 @@ class CouplingScheme:
             data.update(outs)
         return data
 
-    def advance(self, step: int, time: float) -> StepReport:
+    def solve_step(self, step: int, time: float) -> StepReport:
         """Run the coupling iterations of one step (time window).
 
         Returns a :class:`StepReport`; raises :class:`CouplingDiverged` or

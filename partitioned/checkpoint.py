@@ -130,7 +130,7 @@ def save(outdir: Path, cfg: dict, problem, solver, step: int, time: float, loop_
             g = f.create_group("coupler")
             for r, b in enumerate(blobs):
                 g.create_dataset(f"rank{r}", data=np.frombuffer(b, dtype=np.uint8))
-            valve = problem.valve.__dict__ if problem.valve is not None else None
+            valve = problem.valve.state_dict() if problem.valve is not None else None
             f.attrs["state"] = json.dumps({"step": step, "time": time, "valve": valve, **loop_state})
             f.close()
             data = buf.getbuffer()
@@ -253,7 +253,10 @@ def load(outdir: Path, manifest: dict, problem, solver) -> dict:
     if problem.valve is not None:
         if state.get("valve") is None:
             raise CheckpointError(f"checkpoint {where} holds no absorption-valve state")
-        problem.valve.__dict__.update(state["valve"])
+        try:
+            problem.valve.load_state_dict(state["valve"])
+        except KeyError as exc:
+            raise CheckpointError(f"checkpoint {where}: {exc}") from exc
     problem.time = state["time"]
     return state
 

@@ -28,7 +28,7 @@ def cmd_check(args) -> int:
 
 def _mesh(cfg, outdir: Path | None):
     from mpi4py import MPI
-    from partitioned.build import build_mesh_of
+    from partitioned.problem_builder import build_mesh_of
     from partitioned.geometry import format_report, mesh_report, write_mesh_outputs
     bundle = build_mesh_of(cfg)
     report = mesh_report(bundle)
@@ -79,7 +79,7 @@ def cmd_run(args) -> int:
 def cmd_compare(args) -> int:
     from mpi4py import MPI
     from partitioned import compare
-    from partitioned.build import build_problem
+    from partitioned.problem_builder import build_problem
     cfg, scene = _load(args)
     outdir = Path(args.output or Path(cfg["output"]["directory"]) / "compare")
     problem = build_problem(cfg, scene)
@@ -121,7 +121,7 @@ def cmd_stability(args) -> int:
     (partitioned/robin.py)."""
     from mpi4py import MPI
     from partitioned import stability, sweeps
-    from partitioned.build import build_problem
+    from partitioned.problem_builder import build_problem
     cfg, scene = _load(args)  # checked before any meshing
     outdir = Path(args.output or Path(cfg["output"]["directory"]) / "stability")
     if args.robin_weights:

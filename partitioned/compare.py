@@ -17,7 +17,7 @@ import h5py
 import numpy as np
 from mpi4py import MPI
 
-from partitioned import compat
+from foundation import compat
 from partitioned.config import with_acceleration
 from partitioned.timeloop import make_solver, steps_of
 
@@ -76,7 +76,7 @@ class InitialState:
         with h5py.File(self._buffer, "w") as f:
             for name, sub in problem.subsolvers.items():
                 sub.save_checkpoint(f.create_group(name))
-        self._valve = copy.deepcopy(problem.valve.__dict__) if problem.valve else None
+        self._valve = problem.valve.state_dict() if problem.valve else None
 
     def restore(self):
         self._buffer.seek(0)
@@ -84,7 +84,7 @@ class InitialState:
             for name, sub in self.problem.subsolvers.items():
                 sub.load_checkpoint(f[name])
         if self._valve is not None:
-            self.problem.valve.__dict__.update(copy.deepcopy(self._valve))
+            self.problem.valve.load_state_dict(self._valve)
 
 
 def run_method(cfg: dict, problem, initial: InitialState, steps: int | None = None,
@@ -103,8 +103,8 @@ def run_method(cfg: dict, problem, initial: InitialState, steps: int | None = No
     t0 = _time.perf_counter()
     try:
         for k, t in enumerate(times):
-            report = solver.step(k, t)
-            problem.advance(t)
+            report = solver.solve_step(k, t)
+            problem.accept_step(t)
             rec.iterations.append(report.iterations)
             for p, w in getattr(report, "wall_time", {}).items():
                 rec.participant_time[p] = rec.participant_time.get(p, 0.0) + w

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from partitioned.parameters import TABLE as PARAMETER_TABLE
+from foundation.parameters import TABLE as PARAMETER_TABLE
 
 
 class ConfigError(ValueError):

@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 import dolfinx.fem
 
-from partitioned import tags as T
+from foundation import tags as T
 
 
 class InterfaceMismatch(RuntimeError):

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from partitioned import compat
+from foundation import compat
 
 
 #: output.quantities names -> which recorded quantities they select

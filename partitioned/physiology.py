@@ -33,8 +33,8 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from partitioned import tags as T
-from partitioned.drivers import blood_inflow
+from foundation import tags as T
+from foundation.signals import blood_inflow
 
 ML = 1e-6
 
@@ -105,7 +105,7 @@ class LevelSections:
     EPS = 1e-6  # [m] inside the cord surface: the point must lie in a cord cell
 
     def __init__(self, problem, bundle):
-        from partitioned import compat
+        from foundation import compat
         from partitioned.geometry.generators import CNSProfile
         import dolfinx.fem
         self.comm = problem.comm
@@ -249,7 +249,7 @@ def _versions() -> dict:
 
 def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
     """Run ``cfg``'s protocol (physiological or injection); returns an exit code."""
-    from partitioned.build import build_mesh_of, build_problem
+    from partitioned.problem_builder import build_mesh_of, build_problem
     from partitioned.outputs import QuantityRecorder
     from partitioned.physiology_report import analyse_injection, analyse_physiological, write_report
     from partitioned.timeloop import _progress, make_solver, steps_of
@@ -314,8 +314,8 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
     try:
         for k, t in enumerate(times):
             c0 = _time.perf_counter()
-            report = solver.step(k, t)
-            problem.advance(t)
+            report = solver.solve_step(k, t)
+            problem.accept_step(t)
             c1 = _time.perf_counter()
             row = {"time": t, "step": k, "iterations": report.iterations,
                    "blood_inflow": float(blood_inflow(t, period)), **problem.quantities(t)}

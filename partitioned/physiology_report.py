@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from partitioned import parameters as P
-from partitioned import tags as T
+from foundation import parameters as P
+from foundation import tags as T
 
 ML = 1e-6
 SECTIONS = ("foramen_magnum",) + tuple(f"level_{lv}" for lv in T.SPINAL_LEVELS)

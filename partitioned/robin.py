@@ -56,7 +56,7 @@ import copy
 
 import numpy as np
 
-from partitioned import parameters as P
+from foundation import parameters as P
 
 TISSUE_MODULI = ("parenchyma_youngs_modulus", "brain_stem_youngs_modulus",
                  "spinal_cord_youngs_modulus")
@@ -80,7 +80,7 @@ def sigma_depth(poroelastic) -> float:
     from mpi4py import MPI
     from petsc4py import PETSc
 
-    from partitioned import tags as T
+    from foundation import tags as T
     from subsolvers.base import tag_present
     from subsolvers.coordinates import Coordinates
     mesh, ft = poroelastic.submesh.mesh, poroelastic.submesh.facet_tags

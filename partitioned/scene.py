@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from partitioned import parameters as P
+from foundation import parameters as P
 from partitioned.config import end_time
 
 SUBSOLVERS = ("fluid", "poroelastic", "dura")

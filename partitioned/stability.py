@@ -27,16 +27,16 @@ import numpy as np
 
 #: probe size per field kind, near each field's typical magnitude: the map is
 #: affine, so any size is exact up to round-off, which this keeps small.
-_PROBE = {"pressure": 1.0, "velocity": 1e-6, "force": 1e-6, "flow_rate": 1e-9}
+PROBE_SIZE = {"pressure": 1.0, "velocity": 1e-6, "force": 1e-6, "flow_rate": 1e-9}
 
 
 class Sweep:
-    """One coupling sweep of a :class:`~partitioned.coupled.PartitionedSolver`
+    """One coupling sweep of a :class:`~partitioned.partitioned_solver.PartitionedSolver`
     at time t as a function of the (probe-scaled) interface vector; it leaves
     the subsolvers' accepted states untouched."""
 
     def __init__(self, solver, t: float):
-        from partitioned.coupled import FIELD_KIND
+        from foundation.interface_fields import FIELD_KIND
         self.solver, self.scheme = solver, solver.scheme
         self.by_name = {p.name: p for p in solver.participants}
         self.fields = self.scheme.coupled_fields
@@ -44,7 +44,7 @@ class Sweep:
         self.base = {f: np.zeros_like(v) for f, v in self.scheme.values.items()}
         self.sizes = {f: len(self.base[f]) for f in self.fields}
         self.offsets = np.concatenate([[0], np.cumsum(list(self.sizes.values()))])
-        self.scale = np.concatenate([np.full(n, _PROBE[FIELD_KIND[f]])
+        self.scale = np.concatenate([np.full(n, PROBE_SIZE[FIELD_KIND[f]])
                                      for f, n in self.sizes.items()])
 
     def jacobian_action(self, v):

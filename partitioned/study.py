@@ -59,7 +59,7 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from partitioned import compat
+from foundation import compat
 
 TOLERANCES = (1e-4, 1e-6, 1e-8, 1e-10)
 QUICK_TOLERANCES = (1e-6,)
@@ -325,10 +325,10 @@ class FieldError:
 # -------------------------------------------------------------- quantities
 def pulse_wave_speed(times, quantities: list[dict], period: float) -> float:
     """PWS [m/s] along the spinal SAS: the phase lag of the first cardiac
-    harmonic of the flow at each spinal level (``partitioned.tags.
+    harmonic of the flow at each spinal level (``foundation.tags.
     LEVEL_DEPTH``), least-squares delay per depth, over the samples given
     (one cycle, uniform steps). nan with fewer than two levels."""
-    from partitioned.tags import LEVEL_DEPTH
+    from foundation.tags import LEVEL_DEPTH
     t = np.asarray(times)
     depth, delay = [], []
     for level, z in sorted(LEVEL_DEPTH.items(), key=lambda kv: kv[1]):
@@ -461,7 +461,7 @@ class Study:
         self.period = cfg["time"]["cycle_period"]
 
     def _build(self, cfg):
-        from partitioned.build import build_problem
+        from partitioned.problem_builder import build_problem
         from partitioned.compare import InitialState
         from partitioned.scene import Scene
         t0, c0 = _time.perf_counter(), _time.process_time()

@@ -110,7 +110,7 @@ def _monolithic(cfg, problem, initial, steps):
         if k:
             return
         try:
-            F = next(iter(solver._solvers.values())).ksp.getPC().getFactorMatrix()
+            F = solver.factor_matrices()[0]
             info["cond1"] = float(F.getMumpsRinfog(10))
             info["cond2"] = float(F.getMumpsRinfog(11))
             F.setMumpsIcntl(11, 0)
@@ -153,7 +153,7 @@ def run_case(base_path, base_overrides, case, strategies, steps=DEFAULT_STEPS,
              max_iterations=None, spectra=True, progress=print) -> list[dict]:
     """Rows of one case: the monolithic solve, then every strategy."""
     from partitioned import compare
-    from partitioned.build import build_problem
+    from partitioned.problem_builder import build_problem
     from partitioned.config import ConfigError
     from partitioned.scene import Scene
     from partitioned.study import strategy_config

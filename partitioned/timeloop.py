@@ -30,7 +30,9 @@ from mpi4py import MPI
 
 from partitioned import checkpoint as ckpt
 from partitioned.config import end_time
-from partitioned.coupled import FIELD_KIND, MonolithicSolver, PartitionedSolver
+from foundation.interface_fields import FIELD_KIND
+from partitioned.monolithic import MonolithicSolver
+from partitioned.partitioned_solver import PartitionedSolver
 from partitioned.outputs import (FieldWriter, QuantityRecorder, plot_quantities, select_quantities,
                                  write_summary)
 
@@ -204,7 +206,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
     :class:`OutputError` (unwritable directory, disk full) and
     KeyboardInterrupt, each after the summary says how the run ended.
     """
-    from partitioned.build import build_problem
+    from partitioned.problem_builder import build_problem
     # Python's SIGINT handler again at C level: the MPI transport (UCX, Open
     # MPI 5 on Debian 13) replaces it, and Ctrl-C then kills the run
     # without a summary instead of raising KeyboardInterrupt.
@@ -275,13 +277,13 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
     try:
         for k in range(first, len(times)):
             t = times[k]
-            report = solver.step(k, t)
+            report = solver.solve_step(k, t)
             its = report.iterations
             iterations.append(its)
             for name, seconds in getattr(report, "wall_time", {}).items():
                 participant_time[name] = participant_time.get(name, 0.0) + seconds
             setup_time += getattr(report, "setup_time", 0.0)
-            problem.advance(t)
+            problem.accept_step(t)
             row = {"time": t, "step": k, "iterations": its,
                    **select_quantities(problem.quantities(t), cfg["output"]["quantities"])}
             _collective(comm, lambda: recorder.record(row), str(recorder.path))

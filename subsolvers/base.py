@@ -31,7 +31,7 @@ import dolfinx
 import dolfinx.fem
 import dolfinx.fem.petsc
 
-from partitioned import compat
+from foundation import compat
 from subsolvers.linear_solver import DirectSolver
 
 
@@ -85,7 +85,7 @@ def tag_present(tags, value: int) -> bool:
 
 def require_tags(subsolver: str, tags, names, kind: str):
     """Raise :class:`MissingTagError` naming the first absent tag."""
-    from partitioned import tags as T
+    from foundation import tags as T
     table = T.CELL if kind == "cell" else T.FACET
     for name in names:
         if not tag_present(tags, table[name]):
@@ -135,7 +135,7 @@ class Subsolver:
         """b_i of (1) at time t from the stored previous-step state."""
         raise NotImplementedError
 
-    def advance(self):
+    def accept_step(self):
         """Accept the current solution as the previous-step state."""
         raise NotImplementedError
 

@@ -68,9 +68,9 @@ from petsc4py import PETSc
 import dolfinx
 import dolfinx.fem
 
-from partitioned import compat
-from partitioned import parameters as P
-from partitioned import tags as T
+from foundation import compat
+from foundation import parameters as P
+from foundation import tags as T
 from subsolvers.base import (CouplingInput, CouplingOutput, SubmeshData, Subsolver,
                              assemble_matrix, assemble_vector, require_tags, zero_rows)
 from subsolvers.coordinates import Coordinates
@@ -344,7 +344,7 @@ class DuraSolver(Subsolver):
         """d = d_n + dt u of the current velocity (quantities() report d)."""
         self.d.x.array[:] = self.d_n.x.array + self.dt * self.solution.x.array
 
-    def advance(self):
+    def accept_step(self):
         # from the accepted velocity, however it was solved (alone or in the
         # monolithic system, which sets the solution without calling solve)
         self._update_displacement()

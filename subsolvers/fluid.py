@@ -64,9 +64,9 @@ import dolfinx.fem
 import dolfinx.fem.petsc
 import dolfinx.mesh
 
-from partitioned import compat
-from partitioned import parameters as PAR
-from partitioned import tags as T
+from foundation import compat
+from foundation import parameters as PAR
+from foundation import tags as T
 from subsolvers.base import (CouplingInput, CouplingOutput, MissingTagError, SubmeshData,
                              Subsolver, assemble_matrix, assemble_vector, require_tags,
                              tag_present, zero_rows)
@@ -83,7 +83,7 @@ class FluidSolver(Subsolver):
     ----------
     submesh : SubmeshData holding only Omega^f with its cell and facet tags.
     mode : "axisymmetric" or "cartesian" (2D or 3D).
-    params : mapping name -> float (partitioned.parameters names, SI units);
+    params : mapping name -> float (foundation.parameters names, SI units);
         missing names take the Table 1 defaults. ``fluid_density = 0`` gives
         steady Stokes-Brinkman rows (used by the verification tests).
     dt : time step [s].
@@ -93,7 +93,7 @@ class FluidSolver(Subsolver):
         * ``trabecular_resistance`` (alias ``brinkman``) [present cranial_sas /
           absorption cells] - needs rigid_wall facets for n^c;
         * ``trabecular_regions`` [("cranial_sas",)]: the regions (names of
-          ``partitioned.tags.REGIONS``) where the Brinkman drag and n^c live;
+          ``foundation.tags.REGIONS``) where the Brinkman drag and n^c live;
           add "cisterns" for the seed's trabecular SAS throughout;
         * ``injection`` [present injection cells]; ``absorption`` [present
           absorption cells] (0D input ``absorption_rate``);
@@ -161,12 +161,14 @@ class FluidSolver(Subsolver):
             "pin_pressure": bool(terms.get("pin_pressure", False)),
         }
         self.traction_functions: dict[str, Callable[[float], float]] = dict(terms.get("traction", {}))
+        #: Q^injt(t) [m^3/s], given by the builder (a time signal, not a fluid property)
+        self.injection_rate: Callable[[float], float] | None = terms.get("injection_rate")
         self.axial = int(terms.get("axial_direction", 1))
         self.trabecular_regions = tuple(terms.get("trabecular_regions", ("cranial_sas",)))
         verification = terms.get("verification_forcing")
         known = {"trabecular_resistance", "injection", "absorption", "sigma", "dura",
                  "open_parallel_flow", "pin_pressure", "traction", "axial_direction",
-                 "verification_forcing", "trabecular_regions"}
+                 "verification_forcing", "trabecular_regions", "injection_rate"}
         unknown = set(terms) - known
         if unknown:
             raise ValueError(f"fluid: unknown terms {sorted(unknown)}; known: {sorted(known)}")
@@ -179,6 +181,9 @@ class FluidSolver(Subsolver):
             require_tags("fluid (trabecular direction n^c)", ft, ["rigid_wall"], "facet")
         if self.terms["injection"]:
             require_tags("fluid (injection)", ct, ["injection"], "cell")
+            if self.injection_rate is None:
+                raise ValueError("fluid: the injection term is on but no terms['injection_rate'] "
+                                 "(a callable t -> Q^injt [m^3/s]) was given")
         if self.terms["absorption"]:
             require_tags("fluid (absorption)", ct, ["absorption"], "cell")
         if self.terms["dura"]:
@@ -556,7 +561,7 @@ class FluidSolver(Subsolver):
         for name, vec in self._traction_vecs.items():
             b.axpy(float(self.traction_functions[name](t)), vec)
         if self._injection_vec is not None:
-            b.axpy(PAR.injection_rate(self.params, t), self._injection_vec)
+            b.axpy(self.injection_rate(t), self._injection_vec)
         if self._verification_vec is not None:
             b.axpy(1.0, self._verification_vec)
         if self.K is not None:
@@ -583,7 +588,7 @@ class FluidSolver(Subsolver):
         :attr:`previous`: do not keep it beyond the solver's life)."""
         return compat.petsc_vec(self.previous)
 
-    def advance(self):
+    def accept_step(self):
         self.previous.x.array[:] = self.solution.x.array
         self.previous.x.scatter_forward()
 
@@ -707,8 +712,8 @@ class FluidRobinRows(Subsolver):
             b.setArray(arr)
         return b
 
-    def advance(self):
-        self.fluid.advance()
+    def accept_step(self):
+        self.fluid.accept_step()
 
     def quantities(self) -> dict:
         return self.fluid.quantities()

@@ -63,9 +63,9 @@ import dolfinx.fem
 import dolfinx.fem.petsc
 import dolfinx.mesh
 
-from partitioned import compat
-from partitioned import tags as T
-from partitioned.parameters import DEFAULTS, lame_tissue
+from foundation import compat, signals
+from foundation import tags as T
+from foundation.parameters import DEFAULTS, lame_tissue
 from subsolvers.base import (CouplingInput, CouplingOutput, MissingTagError,
                              Subsolver, assemble_matrix, assemble_vector,
                              require_tags, tag_present, zero_rows)
@@ -130,7 +130,7 @@ class PoroelasticSolver(Subsolver):
         facets named in ``terms``.
     mode : ``"axisymmetric"`` or ``"cartesian"`` (2D/3D).
     params : mapping name -> float (Table 1 names, SI), merged over
-        :data:`partitioned.parameters.DEFAULTS`.
+        :data:`foundation.parameters.DEFAULTS`.
     dt : time step [s].
     terms : optional switches and extra data:
         ``winkler_supports`` (bool, default True);
@@ -155,8 +155,8 @@ class PoroelasticSolver(Subsolver):
         The ufl expressions may use ``ufl.SpatialCoordinate(submesh.mesh)``;
         each is assembled once, rhs(t) only scales it.
     petsc_options : extra options for :class:`DirectSolver`.
-    blood_inflow : callable t -> Q_blood [m^3/s]; default
-        ``partitioned.drivers.blood_inflow`` (imported lazily).
+    blood_inflow : callable t -> Q^blood [m^3/s], the cardiac driver (the
+        builder passes the seed's waveform, which is also the default).
     """
 
     name = "poroelastic"
@@ -165,7 +165,7 @@ class PoroelasticSolver(Subsolver):
 
     def __init__(self, submesh, mode: str, params: Mapping, dt: float,
                  terms: Mapping | None = None, petsc_options=None,
-                 blood_inflow: Callable | None = None):
+                 blood_inflow: Callable[[float], float] = signals.blood_inflow):
         super().__init__(petsc_options)
         t0 = time.perf_counter()
         self.timings = {}
@@ -407,9 +407,6 @@ class PoroelasticSolver(Subsolver):
 
     def blood_inflow(self, t: float) -> float:
         """Q_blood(t) [m^3/s]."""
-        if self._blood_inflow is None:
-            from partitioned.drivers import blood_inflow
-            self._blood_inflow = blood_inflow
         return float(self._blood_inflow(t))
 
     def factorize(self):
@@ -447,7 +444,7 @@ class PoroelasticSolver(Subsolver):
         self.timings["solve"] = time.perf_counter() - t0
         return out
 
-    def advance(self):
+    def accept_step(self):
         self.previous.x.array[:] = self.solution.x.array
         self.previous.x.scatter_forward()
 

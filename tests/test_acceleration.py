@@ -56,7 +56,7 @@ class SteppedMap:
 
     def run(self, acc, **kw):
         sch = self.scheme(acc, **kw)
-        its = [sch.advance(s, 0.1 * s).iterations for s in range(len(self.maps))]
+        its = [sch.solve_step(s, 0.1 * s).iterations for s in range(len(self.maps))]
         return sch, its
 
 
@@ -148,7 +148,7 @@ def test_qr3_keeps_the_columns_of_qr2():
     runs = {}
     for flt in ("QR2", "QR3"):
         sch = m.scheme(stepped_iqn(flt))
-        reps = [sch.advance(s, 0.1 * s) for s in range(3)]
+        reps = [sch.solve_step(s, 0.1 * s) for s in range(3)]
         runs[flt] = (reps, sch.values["x"].copy())
     (r2, x2), (r3, x3) = runs["QR2"], runs["QR3"]
     assert sum(r.total_filtered for r in r3) > 10          # the filter is active
@@ -176,7 +176,7 @@ def test_newest_column_is_never_the_one_dropped(flt):
             seen.append(acc._cols.serial[acc._cols.order[0]] == acc._serial - 1)
     acc.observe = observe
     sch = scheme_for(system, "serial", acc, conv=Convergence(1e-10, 0.0, max_iterations=100))
-    reps = [sch.advance(k, 0.3 * k) for k in range(6)]
+    reps = [sch.solve_step(k, 0.3 * k) for k in range(6)]
     assert all(r.converged for r in reps)
     assert len(seen) > 8 and all(seen)
     if flt != "none":
@@ -192,7 +192,7 @@ def test_deleted_columns_are_counted_in_the_log(tmp_path):
     m = SteppedMap(steps=3)
     path = tmp_path / "coupling.csv"
     sch = m.scheme(stepped_iqn("QR3"), log=IterationLog(path))
-    reps = [sch.advance(s, 0.1 * s) for s in range(3)]
+    reps = [sch.solve_step(s, 0.1 * s) for s in range(3)]
     sch.log.close()
     rows = list(csv.DictReader(open(path)))
     assert sum(int(r["qn_filtered"]) for r in rows) == sum(r.total_filtered for r in reps) > 0
@@ -207,7 +207,7 @@ def test_reuse_of_past_steps_reduces_iterations(scaling):
         sch = scheme_for(system, "serial", iqn(omega=0.5, reuse=q, max_columns=60,
                                                scaling=scaling),
                          conv=Convergence(1e-8, 0.0, max_iterations=200))
-        its = [sch.advance(k, 0.2 * k).iterations for k in range(8)]
+        its = [sch.solve_step(k, 0.2 * k).iterations for k in range(8)]
         mean[q] = np.mean(its[1:])
         assert max(rel_err(sch.values, system.exact(0.2 * 7)).values()) < 1e-6
     assert mean[2] < 0.75 * mean[0], mean
@@ -227,7 +227,7 @@ def test_frozen_scaling_carries_the_factorisation_across_steps():
         orig()
     acc._rebuild = rebuild
     for s in range(4):
-        assert sch.advance(s, 0.1 * s).converged
+        assert sch.solve_step(s, 0.1 * s).converged
     assert calls["n"] == 1                                  # the first iteration only
     assert set(acc._cols.step[acc._cols.order]) <= {2, 3}   # reuse = 1
     V = acc._cols.matrix("V") * acc._inv_scale[:, None]
@@ -238,7 +238,7 @@ def test_max_columns_drops_oldest():
     system = random_system(SPEC3, SIZES3, SCALES3, strength=0.9, seed=12)
     acc = iqn(max_columns=3)
     sch = scheme_for(system, "serial", acc, conv=Convergence(1e-10, 0.0, max_iterations=300))
-    rep = sch.advance(0, 0.0)
+    rep = sch.solve_step(0, 0.0)
     assert rep.converged and rep.total_dropped > 0 and max(rep.qn_used) == 3
     assert list(acc._cols.serial[acc._cols.order]) == sorted(acc._cols.serial[acc._cols.order],
                                                              reverse=True)
@@ -255,13 +255,13 @@ def test_iqn_ils_finite_termination(kind, n):
     system = random_system(SPEC2, {"vf": m, "p": m}, SCALES2, strength=0.9, seed=5)
     sch = scheme_for(system, kind, iqn(omega=0.3, filter="QR2", filter_threshold=1e-12),
                      conv=Convergence(1e-12, 0.0, max_iterations=50))
-    rep = sch.advance(0, 0.0)
+    rep = sch.solve_step(0, 0.0)
     assert rep.converged and rep.iterations <= n + 2, rep.iterations
     first = {f: v[0] for f, v in rep.residuals.items()}
     # residual reduced by ~1e12 at iteration n+1: round-off for cond ~ 10
     assert all(rep.residuals[f][min(n + 1, rep.iterations - 1)] < 1e-11 * first[f] for f in first)
     rep_c = scheme_for(system, kind, ConstantRelaxation(1.0),
-                       conv=Convergence(1e-12, 0.0, max_iterations=500)).advance(0, 0.0)
+                       conv=Convergence(1e-12, 0.0, max_iterations=500)).solve_step(0, 0.0)
     assert rep_c.iterations > 2 * rep.iterations
 
 
@@ -276,7 +276,7 @@ def test_near_zero_field_does_not_break_iqn(kind):
     for acc in (iqn(reuse=1), imvj()):
         sch = scheme_for(system, kind, acc, conv=conv)
         for k in range(3):
-            rep = sch.advance(k, 0.5 * k)
+            rep = sch.solve_step(k, 0.5 * k)
             assert rep.converged and rep.iterations < 40
         # same tolerance argument as test_converges_to_exact_solution
         assert max(rel_err(sch.values, system.exact(1.0)).values()) < 1e-8
@@ -285,8 +285,8 @@ def test_near_zero_field_does_not_break_iqn(kind):
 def test_aitken_omega_carried_over_steps():
     system = random_system(SPEC3, SIZES3, SCALES3, strength=0.9, seed=47, time_varying=True)
     sch = scheme_for(system, "serial", aitken(0.4, 0.8))
-    r0 = sch.advance(0, 0.0)
-    r1 = sch.advance(1, 0.5)
+    r0 = sch.solve_step(0, 0.0)
+    r1 = sch.solve_step(1, 0.5)
     assert r0.omega[0] == 0.4
     last = [w for w in r0.omega if not np.isnan(w)][-1]
     # ω of the first iteration of step 1 is the last ω of step 0 (capped, positive)
@@ -305,7 +305,7 @@ def test_imvj_carries_the_jacobian_across_steps():
     for name, acc in (("ils", iqn(reuse=0)), ("imvj", imvj()),
                       ("rsls", imvj(restart="RS-LS", chunk_size=3))):
         sch = scheme_for(system, "serial", acc, conv=Convergence(1e-8, 0.0, max_iterations=200))
-        runs[name] = [sch.advance(k, 0.2 * k).iterations for k in range(8)]
+        runs[name] = [sch.solve_step(k, 0.2 * k).iterations for k in range(8)]
         assert max(rel_err(sch.values, system.exact(0.2 * 7)).values()) < 1e-6
     assert runs["imvj"][0] == runs["ils"][0]      # step 0: no Jacobian yet, the same method
     assert np.mean(runs["imvj"][2:]) < 0.5 * np.mean(runs["ils"][2:]), runs
@@ -320,7 +320,7 @@ def test_imvj_jacobian_satisfies_the_secant_equations():
         acc = imvj(restart=restart, chunk_size=5)
         sch = scheme_for(system, "serial", acc, conv=Convergence(1e-8, 0.0, max_iterations=200))
         for k in range(3):
-            sch.advance(k, 0.2 * k)
+            sch.solve_step(k, 0.2 * k)
             V, W = acc._cols.matrix("V"), acc._cols.matrix("W")
             JV = acc._apply_jacobian(V)
             # cond of the scaled V is bounded by the 1e-2 filter: 1e-8 relative
@@ -336,7 +336,7 @@ def test_imvj_rs_ls_memory_stays_linear():
     acc = imvj(restart="RS-LS", chunk_size=2)
     sch = scheme_for(system, "serial", acc, conv=Convergence(1e-8, 0.0, max_iterations=200))
     for k in range(7):
-        assert sch.advance(k, 0.1 * k).converged
+        assert sch.solve_step(k, 0.1 * k).converged
         assert len(acc._chunks) <= 2                       # restarted every 2 steps
         n = acc.layout.size
         stored = sum(Wt.size + Z.size for Wt, Z in acc._chunks)

@@ -16,12 +16,14 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from partitioned import parameters as P
+from foundation import parameters as P
 from partitioned.verification import dura as VD
 from partitioned.verification import fluid as VF
 from partitioned.verification import poroelastic as VP
 from subsolvers.dura import DuraSolver
 from subsolvers.poroelastic import PoroelasticSolver
+
+pytestmark = pytest.mark.fem  # builds meshes and assembles forms
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DT = 1.25e-3
@@ -57,7 +59,7 @@ def test_fluid_checkpoint_into_poroelastic_raises():
 def test_dt_and_mesh_mismatch_raise():
     a = _dura()
     a.solve(DT)
-    a.advance()
+    a.accept_step()
     with _saved(a) as f:
         with pytest.raises(ValueError, match="dt"):
             _dura(dt=2 * DT).load_checkpoint(f["s"])
@@ -81,7 +83,7 @@ comm = MPI.COMM_WORLD
 s = _dura()
 for k in range(2):
     s.solve((k + 1) * DT)
-    s.advance()
+    s.accept_step()
 # per-rank in-memory files, every rank passes its own group (compare.InitialState)
 buf = io.BytesIO()
 with h5py.File(buf, "w") as f:

@@ -192,7 +192,7 @@ def test_converges_to_exact_solution(kind, acc, n_part):
         system = random_system(SPEC2, SIZES2, SCALES2, seed=2, time_varying=True)
     sch = scheme_for(system, kind, ACCELERATIONS[acc]())
     for step, t in enumerate([0.3, 0.6, 0.9]):
-        rep = sch.advance(step, t)
+        rep = sch.solve_step(step, t)
         assert rep.converged
         # Tolerance: convergence asks ||r_f|| <= 1e-10 ||x̃_f|| per field.  In
         # non-dimensional units the operator I - M̂ has ||(I-M̂)^-1|| <= 1/(1-0.5)
@@ -209,7 +209,7 @@ def test_extrapolation_starts_from_linear_prediction():
     for ex in (0, 1):
         sch = scheme_for(system, "serial", iqn(omega=0.5), extrapolation=ex,
                          conv=Convergence(1e-8, 0.0, max_iterations=100))
-        its[ex] = [sch.advance(k, 0.05 * k).iterations for k in range(6)]
+        its[ex] = [sch.solve_step(k, 0.05 * k).iterations for k in range(6)]
         assert max(rel_err(sch.values, system.exact(0.25)).values()) < 1e-6
     assert sum(its[1][2:]) < sum(its[0][2:]), its
 
@@ -222,14 +222,14 @@ def test_gauss_seidel_divergent_system_diverges_with_constant_relaxation():
     sch = scheme_for(system, "serial", ConstantRelaxation(1.0),
                      conv=Convergence(1e-10, 0.0, max_iterations=100, divergence_factor=1e6))
     with pytest.raises(CouplingDiverged) as e:
-        sch.advance(0, 0.0)
+        sch.solve_step(0, 0.0)
     msg = str(e.value)
     assert "step 0" in msg and f"iteration {e.value.iteration}" in msg and "'p'" in msg
     assert e.value.field == "p" and e.value.step == 0 and e.value.iteration > 5
 
     for acc in (iqn(omega=0.1), aitken(0.1, max_omega=1.0)):
         sch = scheme_for(system, "serial", acc)
-        rep = sch.advance(0, 0.0)
+        rep = sch.solve_step(0, 0.0)
         assert rep.converged
         # same argument as above; here ||(I-G)^-1|| <= 1/1.3 in nondim units
         assert max(rel_err(sch.values, system.exact()).values()) < 1e-8
@@ -246,13 +246,13 @@ def test_restart_is_bit_identical(make, kind):
     system = random_system(SPEC3, SIZES3, SCALES3, strength=0.8, seed=17, time_varying=True)
     conv = lambda: Convergence(1e-9, 0.0, max_iterations=200)  # noqa: E731
     ref = scheme_for(system, kind, make(), conv=conv())
-    reps_ref = [ref.advance(k, 0.1 * k) for k in range(4)]
+    reps_ref = [ref.solve_step(k, 0.1 * k) for k in range(4)]
     a = scheme_for(system, kind, make(), conv=conv())
-    reps = [a.advance(k, 0.1 * k) for k in range(2)]
+    reps = [a.solve_step(k, 0.1 * k) for k in range(2)]
     state = pickle.loads(pickle.dumps(a.state_dict()))
     b = scheme_for(system, kind, make(), conv=conv())
     b.load_state_dict(state)
-    reps += [b.advance(k, 0.1 * k) for k in range(2, 4)]
+    reps += [b.solve_step(k, 0.1 * k) for k in range(2, 4)]
     assert [r.iterations for r in reps] == [r.iterations for r in reps_ref]
     assert [r.residuals for r in reps] == [r.residuals for r in reps_ref]
     for f in ref.values:
@@ -273,7 +273,7 @@ def test_nan_from_participant_raises_naming_it(tmp_path):
     log = IterationLog(tmp_path / "it.csv")
     sch = scheme_for(system, "serial", iqn(omega=0.5), log=log, overrides={"dura": dura})
     with pytest.raises(CouplingDiverged) as e:
-        sch.advance(0, 0.0)
+        sch.solve_step(0, 0.0)
     assert e.value.participant == "dura" and e.value.field == "ud"
     assert "'dura'" in str(e.value) and "iteration 2" in str(e.value) and "step 0" in str(e.value)
     # the two completed iterations and the failed step's summary are on disk
@@ -288,15 +288,15 @@ def test_max_iterations_error_and_warn(caplog):
     conv = Convergence(1e-12, 0.0, max_iterations=4, on_max_iterations="error")
     sch = scheme_for(system, "serial", ConstantRelaxation(0.5), conv=conv)
     with pytest.raises(CouplingNotConverged) as e:
-        sch.advance(3, 0.1)
+        sch.solve_step(3, 0.1)
     assert e.value.step == 3 and e.value.iteration == 3 and set(e.value.residuals) == {"p", "ud"}
     assert "step 3" in str(e.value)
 
     conv = Convergence(1e-12, 0.0, max_iterations=4, on_max_iterations="warn")
     sch = scheme_for(system, "serial", ConstantRelaxation(0.5), conv=conv)
     with caplog.at_level(logging.WARNING, logger="couplers"):
-        rep = sch.advance(0, 0.0)
-        rep2 = sch.advance(1, 0.1)
+        rep = sch.solve_step(0, 0.0)
+        rep2 = sch.solve_step(1, 0.1)
     assert not rep.converged and rep.iterations == 4 and rep.status == "max_iterations"
     assert rep2.iterations == 4
     assert any("not converged" in r.getMessage() for r in caplog.records)
@@ -305,7 +305,7 @@ def test_max_iterations_error_and_warn(caplog):
 def test_min_iterations():
     system = random_system(SPEC2, SIZES2, SCALES2, strength=0.01, seed=29)
     conv = Convergence(1e-3, 0.0, min_iterations=4, max_iterations=50)
-    rep = scheme_for(system, "serial", ConstantRelaxation(1.0), conv=conv).advance(0, 0.0)
+    rep = scheme_for(system, "serial", ConstantRelaxation(1.0), conv=conv).solve_step(0, 0.0)
     assert rep.iterations == 4
 
 
@@ -313,7 +313,7 @@ def test_logs_written_with_expected_columns_and_appended_on_restart(tmp_path):
     system = random_system(SPEC3, SIZES3, SCALES3, seed=31, time_varying=True)
     path = tmp_path / "out" / "coupling.csv"
     sch = scheme_for(system, "serial", iqn(omega=0.5, reuse=1), log=IterationLog(path))
-    reps = [sch.advance(k, 0.1 * k) for k in range(3)]
+    reps = [sch.solve_step(k, 0.1 * k) for k in range(3)]
     state = sch.state_dict()
     sch.log.close()
     rows = list(csv.DictReader(open(path)))
@@ -336,7 +336,7 @@ def test_logs_written_with_expected_columns_and_appended_on_restart(tmp_path):
     sch2 = scheme_for(system, "serial", iqn(omega=0.5, reuse=1),
                       log=IterationLog(path, truncate_after_step=2))
     sch2.load_state_dict(state)
-    sch2.advance(3, 0.3)
+    sch2.solve_step(3, 0.3)
     sch2.log.close()
     steps = list(csv.DictReader(open(steps_path)))
     assert [s["step"] for s in steps] == ["0", "1", "2", "3"]
@@ -368,7 +368,7 @@ def test_explicit_order_groups():
     system = random_system(SPEC3, SIZES3, SCALES3, seed=41)
     sch = scheme_for(system, "serial", iqn(omega=0.5), order=[["porous", "dura"], ["fluid"]])
     assert sch.coupled_fields == ["vf", "t"]
-    assert sch.advance(0, 0.0).converged
+    assert sch.solve_step(0, 0.0).converged
     assert max(rel_err(sch.values, system.exact()).values()) < 1e-8
 
 
@@ -397,7 +397,7 @@ def run(system, sizes, comm_, parts, acc, local):
     init = {{f: np.zeros(sizes[f])[local[f]] for f in sizes}}
     sch = CouplingScheme(parts, kind="serial", acceleration=acc, comm=comm_, initial=init,
                          convergence=Convergence(1e-10, 0.0, max_iterations=100))
-    its = [sch.advance(k, 0.25 * k).iterations for k in range(3)]
+    its = [sch.solve_step(k, 0.25 * k).iterations for k in range(3)]
     return sch.values, its
 
 

@@ -18,12 +18,14 @@ from petsc4py import PETSc
 
 import dolfinx
 
-from partitioned import compat
-from partitioned import parameters as P
-from partitioned import tags as T
+from foundation import compat
+from foundation import parameters as P
+from foundation import tags as T
 from partitioned.verification import dura as V
 from subsolvers.base import MissingTagError, SubmeshData
 from subsolvers.dura import DuraSolver
+
+pytestmark = pytest.mark.fem  # builds meshes and assembles forms
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -293,7 +295,7 @@ def test_mpi_two_processes(tmp_path):
         s.load_checkpoint(f["dura"])
     for k in (2, 3):
         s.solve((k + 1) * dt)
-        s.advance()
+        s.accept_step()
     q = s.quantities()
     for key, val in q.items():
         assert abs(par["transient"]["history"][-1][key] - val) <= 1e-10 * abs(val) + 1e-25

@@ -28,10 +28,12 @@ import pytest
 from mpi4py import MPI
 
 from partitioned import compare, stability
-from partitioned.build import build_problem
+from partitioned.problem_builder import build_problem
 from partitioned.config import load_config
 from partitioned.scene import Scene
 from partitioned.timeloop import make_solver
+
+pytestmark = pytest.mark.fem  # builds meshes and assembles forms
 
 STEPS = 3
 REGIME = ["time.dt=5e-4", "time.end_time=0.01", "parameters.storage_coefficient=1e-4",
@@ -133,7 +135,7 @@ def test_two_processes_give_the_serial_answer(tmp_path, transmission):
     for n in (1, 2):
         out = tmp_path / f"n{n}.json"
         cmd = ["mpirun", "--oversubscribe", "-n", str(n), sys.executable,
-               str(Path(__file__).parent / "mpi_equivalence.py"), path, str(out)] + REGIME + extra
+               "-m", "partitioned.verification.mpi_comparison", "iqn-ils", path, str(out)] + REGIME + extra
         if transmission == "robin":
             cmd += ROBIN
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
@@ -284,7 +286,7 @@ def test_interface_newton_on_two_processes_gives_the_serial_answer(tmp_path):
     for n in (1, 2):
         out = tmp_path / f"n{n}.json"
         cmd = ["mpirun", "--oversubscribe", "-n", str(n), sys.executable,
-               str(Path(__file__).parent / "mpi_newton.py"), path, str(out)] + SEED_PARAMETERS + extra
+               "-m", "partitioned.verification.mpi_comparison", "interface-newton", path, str(out)] + SEED_PARAMETERS + extra
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800)
         assert proc.returncode == 0, proc.stderr[-3000:]
         results[n] = json.loads(out.read_text())

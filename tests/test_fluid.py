@@ -22,11 +22,13 @@ from mpi4py import MPI
 import dolfinx
 import dolfinx.fem
 
-from partitioned import compat
-from partitioned import tags as T
+from foundation import compat
+from foundation import tags as T
 from partitioned.verification import fluid as V
 from subsolvers.base import MissingTagError
 from subsolvers.fluid import FluidSolver
+
+pytestmark = pytest.mark.fem  # builds meshes and assembles forms
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -217,8 +219,7 @@ def test_sources_and_absorption_output(coupled):
     c = s.c
     div = s.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(c.div(uh) * c.r * ufl.dx)),
                            op=MPI.SUM) * c.revolution
-    from partitioned import parameters as PAR
-    Qi = PAR.injection_rate(s.params, t)
+    Qi = s.injection_rate(t)
     assert Qi > 0
     assert abs(div - (Qi - inputs["absorption_rate"])) < 1e-10 * Qi
     dxa = ufl.Measure("dx", domain=s.mesh, subdomain_data=s.cell_tags)(T.CELL["absorption"])
@@ -328,7 +329,7 @@ def test_checkpoint_roundtrip(tmp_path):
     a = V.coupling_solver(MPI.COMM_SELF)
     for k in (1, 2):
         a.solve(k * a.dt, V.coupling_inputs(a, k * a.dt))
-        a.advance()
+        a.accept_step()
     with h5py.File(tmp_path / "ck.h5", "w") as f:
         a.save_checkpoint(f.create_group("s"))
     b = V.coupling_solver(MPI.COMM_SELF)

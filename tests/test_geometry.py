@@ -12,11 +12,13 @@ import pytest
 pytest.importorskip("gmsh")
 pytest.importorskip("dolfinx")
 
-from partitioned import tags  # noqa: E402
+from foundation import tags  # noqa: E402
 from partitioned.geometry import (GENERATORS, build_mesh, default_dimensions,  # noqa: E402
                                   extract_dura, extract_submesh, format_report,
                                   mesh_report, write_mesh_outputs)
-from partitioned.geometry import build as gbuild  # noqa: E402
+from partitioned.geometry import meshing  # noqa: E402
+
+pytestmark = pytest.mark.fem  # builds meshes and assembles forms
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CNS_REF = -1  # coarsest axisymmetric level used for the volume checks (~4k cells)
@@ -128,10 +130,10 @@ def test_extract_dura_2d(cns):
 
 
 def test_cache_reuse(cns, cache):
-    runs = gbuild.GMSH_RUNS
+    runs = meshing.GMSH_RUNS
     mtime = os.path.getmtime(cns.msh_path)
     again = build_mesh("cns", "axisymmetric", refinement=CNS_REF, cache_dir=cache)
-    assert again.from_cache and gbuild.GMSH_RUNS == runs
+    assert again.from_cache and meshing.GMSH_RUNS == runs
     assert os.path.getmtime(cns.msh_path) == mtime and again.msh_path == cns.msh_path
     assert np.array_equal(again.mesh.geometry.x, cns.mesh.geometry.x)
     assert np.array_equal(again.cell_tags.values, cns.cell_tags.values)

@@ -11,10 +11,10 @@ pytest.importorskip("dolfinx")
 
 from mpi4py import MPI  # noqa: E402
 
-from partitioned import compat, tags  # noqa: E402
+from foundation import compat, tags  # noqa: E402
 from partitioned.geometry import (build_mesh, default_dimensions, extract_dura,  # noqa: E402
                                   extract_submesh, mesh_report)
-from partitioned.geometry import build as gbuild  # noqa: E402
+from partitioned.geometry import meshing  # noqa: E402
 
 pytestmark = pytest.mark.fem
 ROOT = Path(__file__).resolve().parent.parent
@@ -96,7 +96,7 @@ def test_handover_drops_merges_renumbers():
         # without the handover DOLFINx refuses the gaps in the node tags
         with pytest.raises(AssertionError):
             compat.model_to_mesh(gmsh.model, MPI.COMM_SELF, 0, 3)
-        stats = gbuild.handover_model()
+        stats = meshing.handover_model()
         assert stats == {"nodes": 5, "dropped_unreferenced": 1, "merged_duplicates": 3,
                          "elements": 3}
         ntags, _, _ = gmsh.model.mesh.getNodes()
@@ -128,7 +128,7 @@ def test_handover_rejects_facets_off_cells():
         gmsh.model.addPhysicalGroup(3, [v], 7)
         gmsh.model.addPhysicalGroup(2, [f], 21)
         with pytest.raises(ValueError, match="belong to no cell"):
-            gbuild.handover_model()
+            meshing.handover_model()
     finally:
         gmsh.finalize()
 
@@ -171,7 +171,7 @@ def test_cns_3d_flow_rates_along_the_axis(cns3d):
     3D generators' cranio-caudal axis: u = e_z gives each cross-section's
     area (P2 holds the constant exactly; 1e-10 covers the quadrature sums),
     a velocity along x[1] gives 0 (they used to be along x[1]: ~0 in 3D)."""
-    from partitioned.build import build_problem
+    from partitioned.problem_builder import build_problem
     from partitioned.config import load_config
     from partitioned.scene import Scene
     cfg = load_config(str(ROOT / "configs" / "cns_3d.toml"),

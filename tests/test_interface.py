@@ -9,10 +9,12 @@ from mpi4py import MPI
 
 import dolfinx.fem
 
-from partitioned import compat
-from partitioned.coupled import SIGMA_NAMES
+from foundation import compat
+from partitioned.links import SIGMA_NAMES
 from partitioned.geometry import build_mesh, extract_submesh
 from partitioned.interface import Transfer
+
+pytestmark = pytest.mark.fem  # builds meshes and assembles forms
 
 
 @pytest.fixture(scope="module")

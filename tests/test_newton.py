@@ -64,7 +64,7 @@ def test_one_newton_update_per_step(jacobian, kind, n_part):
     system = unstable(n_part)
     sch = newton_scheme(system, kind, InterfaceNewton(jacobian=jacobian))
     for step, t in enumerate([0.3, 0.6, 0.9, 1.2]):
-        rep = sch.advance(step, t)
+        rep = sch.solve_step(step, t)
         # the map is affine: a residual, one exact update, the confirming sweep
         assert rep.converged and rep.iterations == 2, (step, rep.iterations, rep.residuals)
         # Tolerance: the update solves (I - J) d = r to round-off times
@@ -117,7 +117,7 @@ def test_matrix_free_recycles_krylov_vectors_across_steps():
     store holds after step 1: later steps need no J v product at all."""
     system = unstable(3, seed=13)
     sch = newton_scheme(system, "serial", InterfaceNewton(jacobian="matrix-free"))
-    reps = [sch.advance(k, 0.2 * k) for k in range(6)]
+    reps = [sch.solve_step(k, 0.2 * k) for k in range(6)]
     assert reps[0].linear_columns > 10
     assert all(r.iterations == 2 for r in reps)
     assert all(r.linear_columns == 0 for r in reps[2:]), [r.linear_columns for r in reps]
@@ -128,12 +128,12 @@ def test_restart_is_bit_identical(jacobian):
     system = unstable(3, seed=17)
     make = lambda: InterfaceNewton(jacobian=jacobian)  # noqa: E731
     ref = newton_scheme(system, "serial", make())
-    reps_ref = [ref.advance(k, 0.1 * k) for k in range(4)]
+    reps_ref = [ref.solve_step(k, 0.1 * k) for k in range(4)]
     a = newton_scheme(system, "serial", make())
-    reps = [a.advance(k, 0.1 * k) for k in range(2)]
+    reps = [a.solve_step(k, 0.1 * k) for k in range(2)]
     b = newton_scheme(system, "serial", make())
     b.load_state_dict(pickle.loads(pickle.dumps(a.state_dict())))
-    reps += [b.advance(k, 0.1 * k) for k in range(2, 4)]
+    reps += [b.solve_step(k, 0.1 * k) for k in range(2, 4)]
     assert [r.residuals for r in reps] == [r.residuals for r in reps_ref]
     for f in ref.values:
         assert np.array_equal(ref.values[f], b.values[f])
@@ -169,7 +169,7 @@ def test_piecewise_linear_participant_gets_one_jacobian_per_piece():
     sch = CouplingScheme(parts, kind="parallel", acceleration=InterfaceNewton(),
                          convergence=Convergence(1e-10, 0.0, max_iterations=20), comm=SELF,
                          initial=init)
-    rep = sch.advance(0, 0.0)
+    rep = sch.solve_step(0, 0.0)
     assert rep.converged and rep.iterations <= 4
     vf, p, q = sch.values["vf"], sch.values["p"], float(sch.values["q"][0])
     assert q == pytest.approx(max(beta * (vf.mean() - theta), 0.0), rel=1e-9, abs=1e-30)
@@ -211,7 +211,7 @@ def test_stability_subcommand_reports_the_spectrum(tmp_path):
     import json
 
     from partitioned import stability
-    from partitioned.build import build_problem
+    from partitioned.problem_builder import build_problem
     from partitioned.cli import main
     from partitioned.scene import Scene
     from partitioned.timeloop import make_solver

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from partitioned.build import build_problem
+from partitioned.problem_builder import build_problem
 from partitioned.config import load_config
-from partitioned.coupled import MonolithicSolver
+from partitioned.monolithic import MonolithicSolver
 from partitioned.outputs import FIELD_UNITS, FieldWriter, _read_pvd
 from partitioned.scene import Scene
 
@@ -36,8 +36,8 @@ def written(tmp_path_factory):
     solution = {}
     for k in range(STEPS):
         t = (k + 1) * cfg["time"]["dt"]
-        solver.step(k, t)
-        problem.advance(t)
+        solver.solve_step(k, t)
+        problem.accept_step(t)
         writer.write(k, t)
         if k % INTERVAL == 0:
             solution[t] = {n: [(f.name, f.function_space.tabulate_dof_coordinates(), f.x.array.copy(),

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from partitioned import parameters as P
-from partitioned import tags as T
+from foundation import parameters as P
+from foundation import tags as T
 from partitioned.config import ConfigError, check_initial_state, load_config
 from partitioned.physiology import cycle_change
 from partitioned.physiology_report import exponential_fit, pulse_wave_speed
@@ -121,7 +121,7 @@ def test_winkler_direction_switch_adds_the_axial_spring(tmp_path):
         g = dolfinx.fem.Function(s.V_d)
         g.interpolate(lambda x: np.vstack([np.full(x.shape[1], vec[0]), np.full(x.shape[1], vec[1])]))
         f.x.array[s.map_d] = g.x.array
-        from partitioned import compat
+        from foundation import compat
         return compat.petsc_vec(f)
 
     ez, er = field((0.0, 1.0)), field((1.0, 0.0))
@@ -198,9 +198,9 @@ def test_valve_threshold_is_absolute():
     """Q = max(beta (p_abs - p_th), 0) with the mean absorption-region pressure
     and p_th both absolute [Pa] (a threshold taken as a deviation from p_0 opened
     the valve ~600 Pa too early). From rest the region sits near p_0 = 600 Pa."""
-    from partitioned.build import build_problem
+    from partitioned.problem_builder import build_problem
     from partitioned.compare import InitialState
-    from partitioned.coupled import MonolithicSolver
+    from partitioned.monolithic import MonolithicSolver
     from partitioned.scene import Scene
     cfg = load_config("configs/cns_injection_1ml.toml", [
         "protocol.kind=none", "geometry.refinement=-1", "parameters.absorption_threshold=550.0",
@@ -212,7 +212,7 @@ def test_valve_threshold_is_absolute():
         initial.restore()
         if p_th != 550.0:
             problem.valve.threshold = p_th
-        MonolithicSolver(problem).step(0, 0.0125)
+        MonolithicSolver(problem).solve_step(0, 0.0125)
         q = problem.quantities(0.0125)
         p_abs = q["fluid.mean_pressure_absorption"]
         assert abs(p_abs - 600.0) < 40.0, p_abs          # one step of injection from rest

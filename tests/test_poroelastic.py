@@ -19,12 +19,14 @@ from petsc4py import PETSc
 
 import dolfinx
 
-from partitioned import compat
-from partitioned import tags as T
-from partitioned.parameters import DEFAULTS
+from foundation import compat
+from foundation import tags as T
+from foundation.parameters import DEFAULTS
 from partitioned.verification import poroelastic as V
 from subsolvers.base import MissingTagError
 from subsolvers.poroelastic import PoroelasticSolver
+
+pytestmark = pytest.mark.fem  # builds meshes and assembles forms
 
 MODES = ("cartesian", "axisymmetric")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -209,7 +211,7 @@ def test_coupling_blocks(mode, gdim):
         assert np.all(vel[off] == 0.0)
         pdofs = s.outputs["porous_pressure"].dofs
         assert np.allclose(out["porous_pressure"].array[pdofs], sol[s.map_p[pdofs]], rtol=0, atol=0)
-        s.advance()
+        s.accept_step()
     ksp.destroy()
 
 
@@ -258,7 +260,7 @@ def test_volume_balance(case):
         assert lhs == pytest.approx(s.dt * Q(t), rel=1e-8), (lhs, s.dt * Q(t))
         assert abs(s.dt * flux) > 0.1 * abs(s.dt * Q(t))   # both terms matter
         P_old = P
-        s.advance()
+        s.accept_step()
 
 
 # ---------------------------------------------------------------- tags
@@ -358,18 +360,18 @@ def test_checkpoint_roundtrip(tmp_path):
     s = make()
     for k in range(2):
         s.solve((k + 1) * s.dt)
-        s.advance()
+        s.accept_step()
     with h5py.File(tmp_path / "c.h5", "w") as f:
         s.save_checkpoint(f.require_group("poroelastic"))
     for k in range(2, 4):
         s.solve((k + 1) * s.dt)
-        s.advance()
+        s.accept_step()
     r = make()
     with h5py.File(tmp_path / "c.h5", "r") as f:
         r.load_checkpoint(f["poroelastic"])
     for k in range(2, 4):
         r.solve((k + 1) * r.dt)
-        r.advance()
+        r.accept_step()
     assert np.array_equal(r.previous.x.array, s.previous.x.array)
     assert np.abs(s.previous.x.array).max() > 0
 

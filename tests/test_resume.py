@@ -96,7 +96,7 @@ def test_monolithic_resume_with_valve_equals_uninterrupted_run(tmp_path):
     later; a run stopped by on_step after step 3 (mid-measurement) and
     resumed gives the uninterrupted run's quantities and valve iterations
     bit for bit."""
-    from partitioned.build import build_mesh_of
+    from partitioned.problem_builder import build_mesh_of
     settings = ["geometry.refinement=-2", "solver.kind=monolithic", "parameters.absorption_threshold=nan",
                 "time.cycle_period=0.05", "parameters.injection_start=0.05", "time.end_time=0.1",
                 "output.checkpoint_interval=0"]

@@ -48,7 +48,7 @@ def test_default_weights_from_table_1():
 def segment():
     """The axisymmetric spinal segment (fluid, cord, dura) at the seed's
     parameters (dt 12.5 ms, c 1e-6 1/Pa, gamma 1)."""
-    from partitioned.build import build_problem
+    from partitioned.problem_builder import build_problem
     from partitioned.scene import Scene
     cfg = load_config("configs/spinal_segment.toml", ["geometry.refinement=-1", "time.end_time=0.05"])
     problem = build_problem(cfg, Scene.from_config(cfg))

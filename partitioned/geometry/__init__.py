@@ -3,10 +3,10 @@
 Generators (see :mod:`.generators`): ``cns`` (closed full CNS, axisymmetric or
 3D), ``spinal_canal`` (a spinal segment), ``box`` and ``channel`` (small test
 geometries).  Every region and boundary carries the tags of
-:mod:`partitioned.tags`.
+:mod:`foundation.tags`.
 """
 from .generators import default_dimensions, GENERATOR_VERSION, MODES  # noqa: F401
-from .build import build_mesh, MeshBundle  # noqa: F401
+from .meshing import build_mesh, MeshBundle  # noqa: F401
 
 GENERATORS = tuple(MODES)
 from .report import mesh_report, format_report, write_mesh_outputs  # noqa: F401,E402

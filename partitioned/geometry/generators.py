@@ -11,7 +11,7 @@ Every generator works the same way:
 4. classify every mesh *entity* afterwards from its own elements (majority
    vote of the element centroids against the analytic shapes for cells; the
    neighbouring cell classes and node coordinates for facets) and put it in
-   the physical group whose tag/name is taken from :mod:`partitioned.tags`.
+   the physical group whose tag/name is taken from :mod:`foundation.tags`.
 
 Classifying after meshing makes the result independent of the entity
 numbering OCC happens to produce.  All lengths are SI metres.
@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from .. import tags
+from foundation import tags
 
 # Bump when a generator changes its output: part of the cache key.
 GENERATOR_VERSION = "5"

@@ -8,7 +8,7 @@ import os
 import numpy as np
 from mpi4py import MPI
 
-from .. import compat, tags
+from foundation import compat, tags
 
 
 def vertex_to_node(mesh) -> np.ndarray:

@@ -7,7 +7,7 @@ from itertools import combinations
 import numpy as np
 import dolfinx.mesh
 
-from .. import compat, tags
+from foundation import compat, tags
 from .report import entity_vertices
 
 

@@ -27,9 +27,9 @@ import dolfinx
 import dolfinx.fem
 import dolfinx.mesh
 
-from partitioned import compat
-from partitioned import parameters as P
-from partitioned import tags as T
+from foundation import compat
+from foundation import parameters as P
+from foundation import tags as T
 from subsolvers.base import SubmeshData
 
 #: Spinal dural sac radius [m] and length [m] (docs/model.md §1)
@@ -317,7 +317,7 @@ def oscillation_check(steps: int = 200, omega_dt: float = 0.1, w0: float = 1e-4,
     hist, dev = [], 0.0
     for k in range(steps):
         solver.solve((k + 1) * dt)
-        solver.advance()
+        solver.accept_step()
         U = (m / dt * U - ke * D) / (m / dt + dt * ke)
         D = D + dt * U
         arr = solver.d.x.array.reshape(-1, 2)
@@ -400,7 +400,7 @@ def transient_run(path: str | None = None, steps: int = 4, save_at: int = 2, n: 
     history = []
     for k in range(steps):
         solver.solve((k + 1) * dt)
-        solver.advance()
+        solver.accept_step()
         history.append(solver.quantities())
         if path and k + 1 == save_at:
             f = h5py.File(path, "w") if comm.rank == 0 else None
@@ -416,7 +416,7 @@ def transient_run(path: str | None = None, steps: int = 4, save_at: int = 2, n: 
             f.close()
         for k in range(save_at, steps):
             other.solve((k + 1) * dt)
-            other.advance()
+            other.accept_step()
         q = other.quantities()
         out["restart_deviation"] = max(abs(q[key] - history[-1][key]) for key in q)
         other.destroy()

@@ -22,9 +22,9 @@ import dolfinx
 import dolfinx.fem
 import dolfinx.mesh
 
-from partitioned import compat
-from partitioned import parameters as PAR
-from partitioned import tags as T
+from foundation import compat, signals
+from foundation import parameters as PAR
+from foundation import tags as T
 from subsolvers.base import SubmeshData
 
 # ------------------------------------------------------------------ meshes
@@ -248,7 +248,7 @@ def womersley(R1: float, R2: float, nr: int = 24, steps_per_period: int = 40, pe
     for k in range(1, nsteps + 1):
         t = k * dt
         solver.solve(t)
-        solver.advance()
+        solver.accept_step()
         ts.append(t)
         qs.append(solver.quantities()["flow_rate_level_C2"])
     ts, qs = np.array(ts[-steps_per_period:]), np.array(qs[-steps_per_period:])
@@ -352,7 +352,8 @@ def coupling_box(comm=MPI.COMM_WORLD, mode: str = "cartesian", n: int = 8):
 def coupling_solver(comm=MPI.COMM_WORLD, mode: str = "cartesian", n: int = 8, dt: float = 0.1):
     from subsolvers.fluid import FluidSolver
     return FluidSolver(coupling_box(comm, mode, n), mode, COUPLING_PARAMS, dt,
-                       terms={"traction": {"open_cranial": lambda t: -0.5 * math.sin(2 * t)}})
+                       terms={"traction": {"open_cranial": lambda t: -0.5 * math.sin(2 * t)},
+                              "injection_rate": lambda t: signals.injection_rate(COUPLING_PARAMS, t)})
 
 
 def coupling_inputs(solver, t: float = 0.0):
@@ -385,7 +386,7 @@ def mpi_case(mode: str = "cartesian", steps: int = 3, checkpoint: str | None = N
     for k in range(start + 1, start + steps + 1):
         t = k * solver.dt
         z = solver.solve(t, coupling_inputs(solver, t))
-        solver.advance()
+        solver.accept_step()
         out = dict(solver.quantities())
         out["absorption_pressure"] = float(z["absorption_pressure"])
         out["dura_reaction_norm"] = z["dura_reaction"].norm()
@@ -403,7 +404,7 @@ def write_checkpoint(path: str, mode: str = "cartesian", steps: int = 2):
     for k in range(1, steps + 1):
         t = k * solver.dt
         solver.solve(t, coupling_inputs(solver, t))
-        solver.advance()
+        solver.accept_step()
     with h5py.File(path, "w") as f:
         g = f.create_group("state")
         solver.save_checkpoint(g)

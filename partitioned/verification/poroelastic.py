@@ -29,9 +29,9 @@ import dolfinx
 import dolfinx.fem
 import dolfinx.mesh
 
-from partitioned import compat
-from partitioned import tags as T
-from partitioned.parameters import lame_tissue
+from foundation import compat
+from foundation import tags as T
+from foundation.parameters import lame_tissue
 from subsolvers.base import SubmeshData
 
 # --------------------------------------------------------------------- meshes
@@ -291,7 +291,7 @@ def mms_run(mode: str, n: int, nu: float = 0.3, storage: float = 0.5, steps: int
     for _ in range(steps):
         t += dt
         solver.solve(t, inputs)
-        solver.advance()
+        solver.accept_step()
     return _norms(solver, ex, t), solver
 
 
@@ -392,7 +392,7 @@ def terzaghi(mode: str = "cartesian", ny: int = 40, dt: float = 2.5e-3,
         k += 1
         t = k * dt
         solver.solve(t)
-        solver.advance()
+        solver.accept_step()
         if abs(t - targets[0]) < 0.5 * dt:
             targets.pop(0)
             p = solver.solution.x.array[solver.map_p[:nloc]]
@@ -413,7 +413,7 @@ def qoi_run(mode: str = "cartesian", n: int = 6, steps: int = 3, dt: float = 0.0
     fluid velocity input) for serial/parallel comparisons: returns QoIs and,
     with ``checkpoint`` (a file path), writes the final state there."""
     from subsolvers.poroelastic import PoroelasticSolver
-    from partitioned.parameters import DEFAULTS
+    from foundation.parameters import DEFAULTS
     sub = mms_mesh(mode, n, comm)
     solver = PoroelasticSolver(sub, mode, DEFAULTS, dt,
                                terms={"clamped": ["porous_outer"],
@@ -425,7 +425,7 @@ def qoi_run(mode: str = "cartesian", n: int = 6, steps: int = 3, dt: float = 0.0
     for _ in range(steps):
         t += dt
         out = solver.solve(t, {"fluid_velocity": compat.petsc_vec(uf)})
-        solver.advance()
+        solver.accept_step()
     q = solver.quantities()
     q["porous_velocity_norm"] = out["porous_velocity"].norm()
     q["porous_pressure_norm"] = out["porous_pressure"].norm()

@@ -7,9 +7,12 @@ from __future__ import annotations
 
 import math
 
-from partitioned import parameters as P
-from partitioned import tags as T
-from partitioned.coupled import AbsorptionValve, CoupledProblem, SIGMA_NAMES
+from foundation import parameters as P
+from foundation import signals
+from foundation import tags as T
+from partitioned.absorption_valve import AbsorptionValve
+from partitioned.links import SIGMA_NAMES
+from partitioned.problem import CoupledProblem
 from subsolvers.base import tag_present
 
 
@@ -34,13 +37,14 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
         sub = extract_submesh(bundle, ["fluid"])
         traction = {}
         if params["open_end_pressure_amplitude"] and tag_present(sub.facet_tags, T.FACET["open_cranial"]):
-            traction["open_cranial"] = lambda t: -P.open_end_pressure(params, t)  # n.sigma.n = -p
+            traction["open_cranial"] = lambda t: -signals.open_end_pressure(params, t)  # n.sigma.n = -p
         subs["fluid"] = FluidSolver(sub, mode, params, dt, terms={
             "traction": traction,
             "trabecular_resistance": phys["trabecular_resistance"],
             "trabecular_regions": ("cranial_sas", "cisterns") if phys["trabecular_cisterns"]
                                   else ("cranial_sas",),
             "injection": phys["injection"],
+            "injection_rate": lambda t: signals.injection_rate(params, t),
             "absorption": phys["absorption_valve"],
             "sigma": phys["poroelastic"],   # rigid tissue: Sigma is a no-slip wall
             "dura": phys["dura"],           # rigid dura: Gamma^d is a no-slip wall
@@ -61,7 +65,7 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
         if not phys["fluid"]:  # tissue only: CSF at rest pressure on Sigma
             terms["drained"] = [n for n in SIGMA_NAMES if n in present]
         subs["poroelastic"] = PoroelasticSolver(sub, mode, params, dt, terms=terms,
-                                                petsc_options=petsc)
+                                                petsc_options=petsc, blood_inflow=signals.blood_inflow)
     if phys["dura"]:
         from subsolvers.dura import DuraSolver
         sub = extract_dura(bundle)

@@ -6,7 +6,7 @@ digit plus sampling error."""
 import numpy as np
 from scipy.integrate import quad
 
-from partitioned.drivers import (blood_inflow, blood_inflow_ml,
+from foundation.signals import (blood_inflow, blood_inflow_ml,
                                  cumulative_blood_inflow_ml, ML)
 
 t = np.linspace(0.0, 1.0, 200001)  # 5 us sampling: peak value error ~1e-6 mL/s

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from mpi4py import MPI
 
-from .. import compat, tags
+from foundation import compat, tags
 from . import generators as G
 
 # number of gmsh mesh generations in this process (the cache test reads it)

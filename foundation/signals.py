@@ -24,7 +24,7 @@ BLOOD_INFLOW_COEFFICIENTS = np.array([
     (1.056115396522858774e-02, 6.512830110700565456e-02),
 ])
 CARDIAC_PERIOD = 1.0  # s
-BLOOD_INFLOW_PEAK_ML = 8.414  # mL/s, max of the series (at t = 0.164 s; tests/test_drivers.py)
+BLOOD_INFLOW_PEAK_ML = 8.414  # mL/s, max of the series (at t = 0.164 s; tests/test_signals.py)
 
 
 def _phases(t, period):
@@ -50,3 +50,15 @@ def cumulative_blood_inflow_ml(t, period: float = CARDIAC_PERIOD):
     phase, iw = _phases(t, period)
     a, b = BLOOD_INFLOW_COEFFICIENTS.T
     return np.sin(phase) @ (a / iw) + (1.0 - np.cos(phase)) @ (b / iw)
+
+
+def injection_rate(params, t: float) -> float:
+    """Constant injection rate Q^injt(t) [m^3/s] inside the injection window."""
+    t0, T = params["injection_start"], params["injection_duration"]
+    return params["injection_volume"] / T if t0 < t <= t0 + T else 0.0
+
+
+def open_end_pressure(params, t: float) -> float:
+    """CSF pressure deviation [Pa] on an open cranial end: the cardiac
+    waveform Q^blood(t) scaled so that its maximum is the amplitude."""
+    return params["open_end_pressure_amplitude"] * float(blood_inflow_ml(t)) / BLOOD_INFLOW_PEAK_ML

@@ -75,16 +75,3 @@ def trabecular_permeabilities(radius: float, volume_fraction: float) -> tuple[fl
 def epidural_support(params) -> float:
     """k^e = E^e / l^e [Pa/m]."""
     return params["epidural_fat_youngs_modulus"] / params["epidural_fat_thickness"]
-
-
-def injection_rate(params, t: float) -> float:
-    """Constant injection rate Q^injt(t) [m^3/s] inside the injection window."""
-    t0, T = params["injection_start"], params["injection_duration"]
-    return params["injection_volume"] / T if t0 < t <= t0 + T else 0.0
-
-
-def open_end_pressure(params, t: float) -> float:
-    """CSF pressure deviation [Pa] on an open cranial end: the cardiac
-    waveform Q^blood(t) scaled so that its maximum is the amplitude."""
-    from partitioned.drivers import BLOOD_INFLOW_PEAK_ML, blood_inflow_ml
-    return params["open_end_pressure_amplitude"] * float(blood_inflow_ml(t)) / BLOOD_INFLOW_PEAK_ML

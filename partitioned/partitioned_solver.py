@@ -1,0 +1,176 @@
+"""The subsolvers as participants of a coupling scheme (``couplers``): each
+solve reads its inputs from the scheme's interface vector and writes its
+outputs back; homogeneous passes give the interface Jacobian's action."""
+from __future__ import annotations
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from couplers import Participant
+from partitioned.problem import CoupledProblem
+
+
+class PartitionedSolver:
+    """The subsolvers as coupling participants of a Dirichlet-Neumann scheme."""
+
+    def __init__(self, problem: CoupledProblem, scheme_factory):
+        self.problem = problem
+        self.time = 0.0
+        participants = []
+        for name in problem.subsolvers:
+            reads = [l for l in problem.links if l.receiver == name]
+            writes = [l for l in problem.links if l.sender == name]
+            read_fields = [l.field for l in reads]
+            write_fields = [l.field for l in writes]
+            if problem.valve is not None and name == "fluid":
+                read_fields.append("absorption_rate")
+                write_fields.append("absorption_pressure")
+            participants.append(Participant(name, read_fields, write_fields,
+                                            self._solve_function(name, reads, writes),
+                                            homogeneous=self._homogeneous_function(name, reads, writes)))
+        if problem.valve is not None:
+            participants.append(Participant("absorption_valve", ["absorption_pressure"],
+                                            ["absorption_rate"], self._valve_solve,
+                                            homogeneous=self._valve_homogeneous,
+                                            linearization_key=self._valve_open_at))
+        self.participants = participants
+        self.scheme = scheme_factory(participants, self.initial_values())
+
+    def _root(self):
+        return self.problem.comm.rank == 0
+
+    def _zero_field(self, field):
+        if field in ("absorption_rate", "absorption_pressure"):
+            return np.zeros(1 if self._root() else 0)
+        link = next(l for l in self.problem.links if l.field == field)
+        return np.zeros(len(link.transfer.rows))
+
+    def initial_values(self) -> dict:
+        """Zero deviations: the seed's rest state."""
+        fields = [l.field for l in self.problem.links]
+        if self.problem.valve is not None:
+            fields += ["absorption_rate", "absorption_pressure"]
+        return {f: self._zero_field(f) for f in fields}
+
+    def _solve_function(self, name, reads, writes):
+        sub = self.problem.participant_subsolver(name)
+        comm = self.problem.comm
+
+        def solve(data):
+            inputs = {}
+            for link in reads:
+                y = sub.inputs[link.input].B.createVecRight()
+                y.array[link.transfer.rows] = data[link.field]
+                inputs[link.input] = y
+            if "absorption_rate" in data:
+                inputs["absorption_rate"] = comm.bcast(
+                    float(data["absorption_rate"][0]) if self._root() else None, root=0)
+            outputs = sub.solve(self.time, inputs)
+            result = {}
+            for link in writes:
+                z = link.transfer.apply(outputs[link.output])
+                result[link.field] = z.array_r[link.transfer.rows].copy()
+            if "absorption_pressure" in sub.outputs and self.problem.valve is not None:
+                p = float(outputs["absorption_pressure"])
+                result["absorption_pressure"] = np.array([p] if self._root() else [])
+            return result
+        return solve
+
+    def _homogeneous_function(self, name, reads, writes):
+        """The subsolver's linear part on a block of m directions: A X = -sum B Y
+        (no sources, no previous-step terms: b and every output offset left
+        out), all m right-hand sides in one MUMPS multi-RHS call; outputs O X
+        through the same transfers as :meth:`_solve_function`."""
+        sub = self.problem.participant_subsolver(name)   # the Robin rows under Robin
+        comm = self.problem.comm
+
+        def dense(rows, m):
+            M = PETSc.Mat().createDense(((rows, None), (None, m)), comm=comm)
+            M.setUp()
+            return M
+
+        def stride(M, which):   # this rank's owned rows (0) or columns (1) of M
+            r0, r1 = M.getOwnershipRange() if which == 0 else M.getOwnershipRangeColumn()
+            return PETSc.IS().createStride(r1 - r0, first=r0, step=1, comm=comm)
+
+        def interface_is(M, which, rows):
+            r0 = (M.getOwnershipRange() if which == 0 else M.getOwnershipRangeColumn())[0]
+            return PETSc.IS().createGeneral(np.asarray(rows, dtype=PETSc.IntType) + r0, comm=comm)
+
+        # the blocks restricted to the interface entries the fields carry (built
+        # once): B_k's columns at the received entries, T O's rows at the sent ones,
+        # so no product ever touches a full-size auxiliary vector
+        B_sub = {l.field: sub.inputs[l.input].B.createSubMatrix(
+            stride(sub.inputs[l.input].B, 0),
+            interface_is(sub.inputs[l.input].B, 1, l.transfer.rows)) for l in reads}
+        C_sub = {}
+        for l in writes:
+            C = l.transfer.M.matMult(sub.outputs[l.output].O)
+            C_sub[l.field] = C.createSubMatrix(interface_is(C, 0, l.transfer.rows), stride(C, 1))
+            C.destroy()
+
+        def homogeneous(data, at):
+            m = next(iter(data.values())).shape[1]
+            n = sub.A.getLocalSize()[0]
+            R = None
+            for link in reads:
+                Yd = data[link.field]
+                if comm.allreduce(int(np.any(Yd != 0.0)), op=MPI.MAX) == 0:
+                    continue  # a zero block of directions: nothing to solve for
+                Y = dense(Yd.shape[0], m)
+                Y.getDenseArray()[:] = Yd
+                Y.assemble()
+                BY = B_sub[link.field].matMult(Y)
+                Y.destroy()
+                if R is None:
+                    R = BY
+                    R.scale(-1.0)
+                else:
+                    R.axpy(-1.0, BY)
+                    BY.destroy()
+            if R is None:
+                R = dense(n, m)
+                R.getDenseArray()[:] = 0.0
+                R.assemble()
+            if "absorption_rate" in data:
+                q = comm.bcast(data["absorption_rate"][0].copy() if self._root() else None, root=0)
+                b = sub.inputs["absorption_rate"].B.getArray(readonly=True)
+                R.getDenseArray()[:] -= np.outer(b, q)
+                R.assemble()
+            X = dense(n, m)
+            sub.factorize().solve_block(R, X)
+            result = {}
+            for link in writes:
+                CX = C_sub[link.field].matMult(X)
+                result[link.field] = CX.getDenseArray().copy()
+                CX.destroy()
+            if "absorption_pressure" in sub.outputs and self.problem.valve is not None:
+                o = sub.outputs["absorption_pressure"].O.getArray(readonly=True)
+                p = comm.allreduce(o @ X.getDenseArray(), op=MPI.SUM)
+                result["absorption_pressure"] = p[None, :] if self._root() else np.zeros((0, m))
+            for o in (R, X):
+                o.destroy()
+            PETSc.garbage_cleanup(comm)  # see Subsolver.solve
+            return result
+        return homogeneous
+
+    def _valve_open_at(self, at):
+        """Whether the valve is open at the iterate ``at`` (same on every rank)."""
+        p = float(at["absorption_pressure"][0]) if self._root() else None
+        return bool(self.problem.comm.bcast(
+            self.problem.valve.rate(p) > 0 if self._root() else None, root=0))
+
+    def _valve_homogeneous(self, data, at):
+        """dQ = beta dp where the valve is open at ``at``, 0 where shut."""
+        slope = self.problem.valve.beta if self._valve_open_at(at) else 0.0
+        return {"absorption_rate": slope * data["absorption_pressure"]}
+
+    def _valve_solve(self, data):
+        p = data["absorption_pressure"]
+        rate = [self.problem.valve.rate(float(p[0]))] if self._root() else []
+        return {"absorption_rate": np.array(rate)}
+
+    def solve_step(self, step: int, t: float):
+        self.time = t
+        return self.scheme.solve_step(step, t)
