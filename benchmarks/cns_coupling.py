@@ -44,24 +44,29 @@ from partitioned.timeloop import make_solver, steps_of
 
 COLUMNS = ["method", "transmission", "scheme", "acceleration", "status", "steps",
            "first_step_iterations", "mean_iterations_after_cycle", "max_iterations_after_cycle",
-           "seconds_per_step_after_cycle", "ratio_per_step_to_monolithic", "setup_seconds",
-           "setup_sweeps_seconds", "run_seconds_incl_setup", "ratio_run_to_monolithic", "jv_products_first_step",
+           "seconds_per_step_after_cycle", "cpu_seconds_per_step_after_cycle",
+           "ratio_per_step_to_monolithic", "setup_seconds",
+           "setup_sweeps_seconds", "run_seconds_incl_setup", "cpu_run_seconds_incl_setup",
+           "ratio_run_to_monolithic", "jv_products_first_step",
            "jv_products_per_step_after_cycle",
-           "max_rel_difference"]
+           "max_rel_difference", "iterations_of_steps"]
 
 
 def strategies(cfg, omegas):
-    """(name, transmission, scheme, acceleration section) of every strategy."""
+    """(name, transmission, scheme, acceleration section) of every strategy;
+    constant relaxation and Aitken get a callable section (their omega needs
+    the spectrum, computed only for the methods that run)."""
     out = []
     for label, tcfg in stability.transmission_variants(cfg):
         for scheme in ("serial", "parallel"):
             for typ in ACCELERATION_SCHEMA:
                 accs = []
                 if typ == "constant":
-                    accs = [("constant", {"type": typ, "omega": 0.9 * omegas[(label, scheme)]})]
+                    accs = [("constant", lambda key=(label, scheme), typ=typ:
+                             {"type": typ, "omega": 0.9 * omegas[key]})]
                 elif typ == "aitken":
-                    w = omegas[(label, scheme)]
-                    accs = [("aitken", {"type": typ, "omega": 0.9 * w, "max_omega": w})]
+                    accs = [("aitken", lambda key=(label, scheme), typ=typ:
+                             {"type": typ, "omega": 0.9 * omegas[key], "max_omega": omegas[key]})]
                 elif typ == "interface-newton":
                     accs = [(f"interface-newton({j})", {"type": typ, "jacobian": j})
                             for j in ACCELERATION_SCHEMA[typ]["jacobian"].choices]
@@ -70,33 +75,49 @@ def strategies(cfg, omegas):
                             "filter_threshold": 1e-8, "scaling": "frozen"}
                     accs = [(typ, {"type": typ, **{k: v for k, v in keep.items()
                                                    if k in ACCELERATION_SCHEMA[typ]}})]
+                    if "reuse" in ACCELERATION_SCHEMA[typ]:  # issue 8: bounded memory
+                        accs.append((f"{typ}(reuse=20)", {**accs[0][1], "reuse": 20}))
                 for name, acc in accs:
                     out.append((f"{label}/{scheme}/{name}", label, tcfg, scheme, acc))
     return out
 
 
-def run(cfg, problem, initial, n_cycle):
-    """One whole run; returns a dict of per-step figures (or the error)."""
+def run(cfg, problem, initial, n_cycle, budget=None):
+    """One whole run; returns a dict of per-step figures (or the error). With
+    ``budget`` [s of wall time] the run stops after the step that exceeds it
+    (status says so; the figures are those of the steps done)."""
     initial.restore()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     solver = make_solver(cfg, problem, None)
-    its, secs, sols, jv, lin, status = [], [], [], [], [], "ok"
+    its, secs, cpus, sols, jv, lin, status = [], [], [], [], [], [], "ok"
     for k, t in enumerate(steps_of(cfg)):
-        t1 = time.perf_counter()
+        if budget is not None and time.perf_counter() - t0 > budget:
+            status = (f"stopped by --budget-seconds {budget:g} after {k} steps "
+                      f"({time.perf_counter() - t0:.0f} s wall)")
+            break
+        t1, c1 = time.perf_counter(), time.process_time()
         try:
             rep = solver.solve_step(k, t)
         except Exception as exc:  # a failing method is a result
-            status = f"step {k}: {type(exc).__name__}: {str(exc)[:160]}"
+            status = f"step {k}: {type(exc).__name__}: {str(exc)[:300]}"
+            if getattr(exc, "iteration", None) is not None:
+                status += f" [stopped at iteration {exc.iteration + 1} of step {k}]"
             break
         problem.accept_step(t)
         secs.append(time.perf_counter() - t1)
+        cpus.append(time.process_time() - c1)
         its.append(getattr(rep, "iterations", 1))
         jv.append(getattr(rep, "linear_columns", 0))
         lin.append(getattr(rep, "linear_time", 0.0))
         sols.append({n: s.solution.x.array.copy() for n, s in problem.subsolvers.items()})
     acc = getattr(getattr(solver, "scheme", None), "acceleration", None)
-    return {"its": its, "secs": secs, "sols": sols, "jv": jv, "lin": lin, "status": status,
-            "total": time.perf_counter() - t0, "setup": float(getattr(acc, "setup_time", 0.0))}
+    return {"its": its, "secs": secs, "cpus": cpus, "sols": sols, "jv": jv, "lin": lin,
+            "status": status, "total": time.perf_counter() - t0,
+            "cpu_total": time.process_time() - c0,
+            # partitioned: the acceleration's set-up (interface Newton: J); monolithic:
+            # its factorisation, done in step 0
+            "setup": float(getattr(acc, "setup_time", 0.0) if acc is not None
+                           else getattr(solver, "time_factorize", 0.0))}
 
 
 def max_difference(sols, ref, comm=MPI.COMM_WORLD) -> float:
@@ -116,6 +137,9 @@ def main():
     ap.add_argument("--methods", nargs="*", help="run only these (names as in the table; "
                     "'monolithic' always runs)")
     ap.add_argument("--max-iterations", type=int, default=3000)
+    ap.add_argument("--budget-seconds", type=float, default=None,
+                    help="stop a method after the step that exceeds this wall time (its row "
+                    "says so and gives the figures of the steps done)")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--output", default="results/benchmarks/cns_coupling")
     args = ap.parse_args()
@@ -132,24 +156,33 @@ def main():
     if root:
         out.mkdir(parents=True, exist_ok=True)
     problem = build_problem(cfg, Scene.from_config(cfg))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for sub in problem.subsolvers.values():   # shared by every partitioned run
         sub.factorize()
     t_factor = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+    c_factor = time.process_time() - c0
     initial = compare.InitialState(problem)
 
-    omegas, lines = {}, [f"subsolver factorisation (shared, added to every partitioned run): {t_factor:.2f} s"]
-    for label, tcfg in stability.transmission_variants(cfg):
-        for scheme in ("serial", "parallel"):
-            solver = make_solver(compare.variant_config(tcfg, "partitioned", scheme), problem, None)
+    lines = [f"subsolver factorisation (shared, added to every partitioned run): {t_factor:.2f} s"]
+    variants = dict(stability.transmission_variants(cfg))
+
+    class Omegas(dict):
+        """Largest stable constant omega per (transmission, scheme), from the
+        dominant eigenvalue (power iteration), computed when first needed."""
+        def __missing__(self, key):
+            label, scheme = key
+            solver = make_solver(compare.variant_config(variants[label], "partitioned", scheme),
+                                 problem, None)
             lam = stability.dominant_eigenvalue(solver, t["start_time"] + t["dt"])
             initial.restore()
-            omegas[(label, scheme)] = stability.largest_stable_omega([lam])
-            lines.append(f"{label}/{scheme}: dominant interface eigenvalue {lam.real:.4g}{lam.imag:+.3g}i, "
-                         f"largest stable constant omega {omegas[(label, scheme)]:.3g}")
-    if root:
-        print("\n".join(lines), flush=True)
-        (out / "spectrum.txt").write_text("\n".join(lines) + "\n")
+            self[key] = w = stability.largest_stable_omega([lam])
+            lines.append(f"{label}/{scheme}: dominant interface eigenvalue {lam.real:.4g}"
+                         f"{lam.imag:+.3g}i, largest stable constant omega {w:.3g}")
+            if root:
+                print(lines[-1], flush=True)
+                (out / "spectrum.txt").write_text("\n".join(lines) + "\n")
+            return w
+    omegas = Omegas()
 
     csv_path = out / "cns_coupling.csv"
     if root:
@@ -161,8 +194,10 @@ def main():
     mono_step = float(np.mean(mono["secs"][after]))
     rows = [{"method": "monolithic", "status": mono["status"], "steps": len(mono["its"]),
              "first_step_iterations": 1, "seconds_per_step_after_cycle": mono_step,
-             "run_seconds_incl_setup": mono["total"]}]
-    todo = strategies(cfg, omegas)
+             "cpu_seconds_per_step_after_cycle": float(np.mean(mono["cpus"][after])),
+             "setup_seconds": mono["setup"], "run_seconds_incl_setup": mono["total"],
+             "cpu_run_seconds_incl_setup": mono["cpu_total"]}]
+    todo = strategies(cfg, omegas)   # lazy: only the listed constant/Aitken rows compute omega
     if args.methods:   # in the order given
         unknown = [m for m in args.methods if m not in [s[0] for s in todo]]
         if unknown:
@@ -172,8 +207,9 @@ def main():
         print("strategies:", ", ".join(s[0] for s in todo), flush=True)
     for name, label, tcfg, scheme, acc in [(None,) * 5] + todo:   # None: the monolithic row
         if name is not None:
+            acc = acc() if callable(acc) else acc
             mcfg = compare.variant_config(tcfg, "partitioned", scheme, acc)
-            r = run(mcfg, problem, initial, n_cycle)
+            r = run(mcfg, problem, initial, n_cycle, args.budget_seconds)
             its = r["its"]
             row = {"method": name, "transmission": label, "scheme": scheme, "acceleration": acc["type"]
                    + (f"({acc['jacobian']})" if "jacobian" in acc else ""),
@@ -181,10 +217,14 @@ def main():
                    "first_step_iterations": its[0] if its else "",
                    "setup_seconds": r["setup"], "jv_products_first_step": r["jv"][0] if r["jv"] else "",
                    # of the set-up, the homogeneous sweeps (the rest: LU of I - J, gathers)
-                   "setup_sweeps_seconds": r["lin"][0] if r["lin"] and r["setup"] else ""}
+                   "setup_sweeps_seconds": r["lin"][0] if r["lin"] and r["setup"] else "",
+                   "iterations_of_steps": " ".join(map(str, its[:8])) + (" ..." if len(its) > 8
+                                                                        else "")}
             if r["status"] == "ok":
                 total = r["total"] + t_factor
                 step = float(np.mean(r["secs"][after]))
+                row.update(cpu_seconds_per_step_after_cycle=float(np.mean(r["cpus"][after])),
+                           cpu_run_seconds_incl_setup=r["cpu_total"] + c_factor)
                 row.update(mean_iterations_after_cycle=float(np.mean(its[after])),
                            max_iterations_after_cycle=int(max(its[after])),
                            seconds_per_step_after_cycle=step,

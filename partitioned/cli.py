@@ -103,9 +103,15 @@ def cmd_study(args) -> int:
     from partitioned import study
     cfg, _ = _load(args)
     outdir = Path(args.output or Path(cfg["output"]["directory"]) / "study")
-    keep = (lambda name: any(p in name for p in args.strategies)) if args.strategies else None
+    keep = ("all" if args.strategies == ["all"] else
+            (lambda name: any(p in name for p in args.strategies)) if args.strategies else None)
+    shard = tuple(int(v) for v in args.shard.split("/")) if args.shard else (0, 1)
     s = study.run(cfg, outdir, quick=args.quick, tolerances=args.tolerances,
-                  max_iterations=args.max_iterations, steps=args.steps, strategy_filter=keep)
+                  max_iterations=args.max_iterations, steps=args.steps, strategy_filter=keep,
+                  budget_s=args.budget, shard=shard, workers=args.workers,
+                  argv=study.worker_argv(sys.argv[1:]))
+    if args.shard:
+        return 0
     if MPI.COMM_WORLD.rank == 0:
         print((outdir / "study_summary.md").read_text())
         print(f"written: {outdir}/study.csv, study.md, study.png, study_summary.md "
@@ -187,7 +193,14 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=None,
                    help="simulated steps of the scene's dt (default: the scene's interval)")
     p.add_argument("--strategies", nargs="*", metavar="PATTERN",
-                   help="strategies whose name contains one of these (default: all)")
+                   help="strategies whose name contains one of these, or 'all' (default: the "
+                   "serial scheme with one transmission on every interface, docs/study.md)")
+    p.add_argument("--budget", type=float, default=None, metavar="SECONDS",
+                   help="CPU seconds after which a partitioned run is stopped (default 200; "
+                   "--quick: 30)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="worker processes the strategies are split over (default 1)")
+    p.add_argument("--shard", help=argparse.SUPPRESS)  # I/N: one worker of --workers N
     p.add_argument("--output", help="directory (default: <output.directory>/study)")
     p.set_defaults(func=cmd_study)
     p = sub.add_parser("stability", help="interface spectrum per transmission x scheme with the "

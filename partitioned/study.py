@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import copy
 import itertools
+import json
 import math
 import time as _time
 from pathlib import Path
@@ -79,6 +80,26 @@ QUICK_MAX_ITERATIONS = 1000
 #: acceleration keys that tune a method rather than define one: not
 #: enumerated as strategies (the config's values are used)
 TUNING_KEYS = ("type", "filter", "scaling")
+#: default iteration cap per step of the partitioned runs (the config's cap is
+#: room for one run; whole-memory IQN-ILS needs ~950 in the first step of the
+#: default cns, constant relaxation and Aitken never converge there)
+MAX_ITERATIONS = 1500
+#: CPU seconds after which a partitioned run is stopped (checked after every
+#: step; the row says "over budget" with the steps done): bounds what a strategy
+#: that converges but slowly (hundreds of iterations in every step) costs
+RUN_BUDGET_S = 200.0
+QUICK_RUN_BUDGET_S = 30.0
+#: quasi-Newton settings of a strategy whose type is not the config's own: the
+#: interface map is affine and the same in every step (linear physics, fixed
+#: dt), so every secant pair stays valid and the model keeps them all
+#: (docs/quasi_newton.md: bounded memories diverge on the default cns)
+WHOLE_MEMORY = {"reuse": 1000, "max_columns": 5000, "filter_threshold": 1e-8,
+                "scaling": "frozen"}
+#: relaxation factor (constant, Aitken's first, a quasi-Newton method's first
+#: iteration) of a strategy whose type is not the config's own, as a fraction
+#: of the largest stable constant factor of the interface map's dominant
+#: eigenvalue (power iteration, one process; under MPI: the config's values)
+OMEGA_FRACTION = 0.9
 #: quantities of interest: label -> recorded quantity
 QOIS = {"flow_FM": "fluid.flow_rate_foramen_magnum", "flow_C2": "fluid.flow_rate_level_C2",
         "ICP": "poroelastic.icp", "cord_C2": "poroelastic.displacement_C2"}
@@ -132,14 +153,52 @@ def strategies(cfg: dict | None = None) -> list[dict]:
     return out
 
 
+def not_by_default(strategy: dict) -> str:
+    """Why ``strategy`` is left out of the default study ("" if it is in):
+    the study on the default cns has to fit 30 minutes on 2 cores
+    (docs/study.md); ``--strategies all`` runs these too."""
+    sol = strategy["solver"]
+    if sol.get("scheme") == "parallel":
+        return ("parallel scheme: at the seed's parameters its Dirichlet-Neumann map has "
+                "eigenvalues near +-50i and its interface vector twice the serial one "
+                "(11,211 values on cns): no quasi-Newton variant converged in 1000 iterations "
+                "of the first step (docs/study.md), interface Newton needs a J of 4x the size")
+    acc = sol.get("acceleration", {})
+    if acc.get("type") == "iqn-imvj" and acc.get("restart") == "none":
+        return ("IQN-IMVJ without restart: an explicit n x n inverse Jacobian (n = 5,979 on "
+                "cns: peak RSS 1.6 GB) and, with every column kept, the iterations of IQN-ILS "
+                "(docs/quasi_newton.md); IQN-IMVJ[RS-LS] stands for IQN-IMVJ")
+    choices = {v for v in sol.get("transmission", {}).values() if isinstance(v, str)}
+    if len(choices) > 1:
+        return ("mixed transmission (Robin on one interface only): its spectral radius lies "
+                "between Dirichlet-Neumann and Robin on both (docs/robin.md)")
+    return ""
+
+
+def _tuned(cfg: dict, acc: dict, omega: float | None) -> dict:
+    """The acceleration section of a strategy: the config's own values if the
+    config's type is the strategy's, else whole memory (quasi-Newton) and
+    ``omega`` where the type has these keys."""
+    from partitioned.config import ACCELERATION_SCHEMA
+    if acc.get("type") == cfg["solver"]["acceleration"]["type"]:
+        return acc
+    keys = ACCELERATION_SCHEMA[acc["type"]]
+    out = {k: v for k, v in WHOLE_MEMORY.items() if k in keys and "reuse" in keys}
+    if omega is not None and "omega" in keys:
+        out["omega"] = omega
+    return {**out, **acc}
+
+
 def strategy_config(cfg: dict, strategy: dict, tolerance: float | None = None,
-                    max_iterations: int | None = None) -> dict:
+                    max_iterations: int | None = None, omega: float | None = None) -> dict:
     """``cfg`` solved partitioned with ``strategy``; the config's other
-    acceleration settings (omega, reuse, ...) are kept where the type has
-    them (:func:`partitioned.config.with_acceleration`)."""
+    acceleration settings are kept where the type has them
+    (:func:`partitioned.config.with_acceleration`), a type other than the
+    config's gets whole memory and ``omega`` (:func:`_tuned`)."""
     from partitioned.compare import variant_config
     sol_over = strategy["solver"]
-    cfg = variant_config(cfg, "partitioned", sol_over.get("scheme"), sol_over.get("acceleration"),
+    cfg = variant_config(cfg, "partitioned", sol_over.get("scheme"),
+                         _tuned(cfg, sol_over.get("acceleration"), omega),
                          tolerance, max_iterations)
     for key, value in sol_over.items():
         if key in ("scheme", "acceleration"):
@@ -435,30 +494,57 @@ def _run_row(kind, method, level, tolerance, rec, build_s, cfg, build_cpu=0.0):
             "cpu_s": build_cpu + getattr(rec, "cpu_time", math.nan), "status": rec.error or "ok"}
 
 
+class OverBudget(RuntimeError):
+    """A partitioned run stopped by the study's CPU budget per run."""
+
+
+def _transmission_label(strategy: dict) -> str:
+    return "+".join(f"{k}={v}" for k, v in strategy["solver"].get("transmission", {}).items())
+
+
 class Study:
-    """The study's runs and rows (see the module docstring)."""
+    """The study's runs and rows (see the module docstring). ``shard = (i, n)``
+    runs only the strategies of worker i of n (dealt out in turn); every worker runs the reference and the scene's level, worker 0 also the
+    coarser levels and the rows of the strategies not run."""
 
     def __init__(self, cfg: dict, outdir: Path, quick: bool = False, tolerances=None,
                  max_iterations: int | None = None, levels=LEVELS, steps: int | None = None,
-                 strategy_filter=None, progress=print):
+                 strategy_filter=None, progress=None, budget_s: float | None = None,
+                 shard: tuple[int, int] = (0, 1)):
         self.cfg = cfg
         self.outdir = Path(outdir)
         self.quick = quick
         self.tolerances = tuple(tolerances or (QUICK_TOLERANCES if quick else TOLERANCES))
         self.max_iterations = max_iterations or (QUICK_MAX_ITERATIONS if quick
-                                                 else cfg["solver"]["max_iterations"])
+                                                 else MAX_ITERATIONS)
+        self.budget_s = budget_s or (QUICK_RUN_BUDGET_S if quick else RUN_BUDGET_S)
         self.shift = QUICK_SHIFT if quick else 0
         self.levels = tuple(lv + self.shift for lv in levels)
         self.reference_level = REFERENCE_LEVEL + self.shift
         self.scene_level = self.shift  # where the partitioned runs are
         self.steps = steps or (QUICK_STEPS if quick else None)
-        self.strategies = [s for s in strategies(cfg)
-                           if strategy_filter is None or strategy_filter(s["name"])]
+        every = strategies(cfg)
+        if strategy_filter == "all":
+            chosen, self.not_run = every, []
+        elif strategy_filter is None:
+            chosen = [st for st in every if not not_by_default(st)]
+            self.not_run = [(st["name"], not_by_default(st)) for st in every
+                            if not_by_default(st)]
+        else:
+            chosen = [st for st in every if strategy_filter(st["name"])]
+            self.not_run = [(st["name"], "not selected by --strategies") for st in every
+                            if not strategy_filter(st["name"])]
+        self.shard = shard
+        i, n = shard   # dealt out in a snake order, so that each worker gets a mix
+        self.strategies = [st for j, st in enumerate(chosen) if (j + j // n) % n == i]
         self.rows = []
         self.comm = MPI.COMM_WORLD
+        progress = progress or (lambda *a: print(*a, flush=True))
         self.progress = progress if self.comm.rank == 0 else (lambda *a, **k: None)
         self.axisymmetric = cfg["geometry"]["mode"] == "axisymmetric"
         self.period = cfg["time"]["cycle_period"]
+        self.omegas = {}
+        self.n_samples = 0
 
     def _build(self, cfg):
         from partitioned.problem_builder import build_problem
@@ -481,10 +567,14 @@ class Study:
         self.period = min(self.cfg["time"]["cycle_period"], self._interval(ref_cfg))
         self.whole_cycle = self.period == self.cfg["time"]["cycle_period"]
         self.dt_s, keys = _sample_keys(list(level_cfgs.values()), self.period)
+        self.n_samples = len(keys)
         self.progress(f"study: reference (mesh size x{ref_cfg['geometry']['mesh_size']:g}, "
                       f"dt = {ref_cfg['time']['dt']:g} s), levels {list(self.levels)}, "
                       f"{len(self.strategies)} strategies x tolerances {list(self.tolerances)}, "
-                      f"iteration cap {self.max_iterations}, {len(keys)} field samples")
+                      f"iteration cap {self.max_iterations}, budget {self.budget_s:g} s CPU "
+                      f"per run, {len(keys)} field samples"
+                      + (f" (worker {self.shard[0]} of {self.shard[1]})" if self.shard[1] > 1
+                         else ""))
         # the reference: snapshots at the sample times, every step's quantities
         problem, initial, build_s = self._build(ref_cfg)
         ref_views = FieldViews(problem)
@@ -501,7 +591,12 @@ class Study:
                        self.build_cpu)
         self._add(row)
         for lv in self.levels:
-            self._level(lv, level_cfgs[lv])
+            if self.shard[0] == 0 or lv == self.scene_level:
+                self._level(lv, level_cfgs[lv])
+        if self.shard[0] == 0:
+            for name, why in self.not_run:
+                self._add({"kind": "partitioned", "method": name, "level": self.scene_level,
+                           "status": f"not run: {why}"})
         del problem, initial
 
     def _errors(self, error: FieldError, key_prefix: str) -> dict:
@@ -509,6 +604,26 @@ class Study:
         out = {f"{key_prefix}{n}": v for n, v in res.items()}
         out[f"{key_prefix}fields"] = max(res.values()) if res else math.nan
         return out
+
+    def _omega(self, cfg, strategy, problem, initial):
+        """OMEGA_FRACTION x the largest stable constant factor of this
+        transmission x scheme's dominant eigenvalue (cached; None under MPI)."""
+        if self.comm.size > 1:
+            return None
+        key = (strategy["solver"].get("scheme"), _transmission_label(strategy))
+        if key not in self.omegas:
+            from partitioned import stability
+            from partitioned.timeloop import make_solver
+            t0 = _time.perf_counter()
+            pcfg = strategy_config(cfg, strategy)
+            lam = stability.dominant_eigenvalue(make_solver(pcfg, problem, None),
+                                                steps_of_first(cfg))
+            initial.restore()
+            w = min(OMEGA_FRACTION * stability.largest_stable_omega([lam]), 1.0)
+            self.omegas[key] = (w if w > 0 else None, lam)
+            self.progress(f"  {'/'.join(key)}: dominant eigenvalue {lam:.4g}, omega {w:.3g} "
+                          f"({_time.perf_counter() - t0:.1f} s)")
+        return self.omegas[key][0]
 
     def _level(self, lv, cfg):
         from partitioned.timeloop import steps_of
@@ -531,28 +646,37 @@ class Study:
             row.update(quantity_errors(times, rec.quantities, self.ref["times"],
                                        self.ref["quantities"], self.period, self.whole_cycle))
         row["extrapolated_nodes"] = self.ref_error.extrapolated
-        self._add(row)
+        if self.shard[0] == 0 or lv != self.scene_level:
+            self._add(row)
         if lv != self.scene_level:
             return
         self.discretisation_error = row.get("err_fields", math.nan)
         coupling = FieldError(views, own.data, self.axisymmetric)
         for strategy in self.strategies:
             failed = None
+            omega = self._omega(cfg, strategy, problem, initial)
             for tol in self.tolerances:
                 if failed:
                     self._add({"kind": "partitioned", "method": strategy["name"], "level": lv,
                                "tolerance": tol, "status": f"not run: failed at tolerance "
                                f"{failed[0]:g} ({failed[1]})"})
                     continue
-                pcfg = strategy_config(cfg, strategy, tol, self.max_iterations)
+                pcfg = strategy_config(cfg, strategy, tol, self.max_iterations, omega)
                 self.ref_error.attach(views)
                 coupling.attach(views)
+                c_start = [None]
 
                 def hook(k, t, _):
                     key = _key_of(t, self.dt_s)
                     self.ref_error.observe(key)
                     coupling.observe(key)
+                    used = _time.process_time() - c_start[0]
+                    if used > self.budget_s and k + 1 < len(times):
+                        raise OverBudget(f"over budget: stopped after step {k} of "
+                                         f"{len(times)}: {used:.0f} s CPU > {self.budget_s:g} s "
+                                         f"per run")
                 self.progress(f"  {strategy['name']} at tolerance {tol:g} ...")
+                c_start[0] = _time.process_time()
                 try:
                     rec = _timed_run(pcfg, problem, initial, hook)
                 except Exception as exc:  # a strategy the solver cannot build is a result
@@ -560,8 +684,12 @@ class Study:
                     rec = RunRecord(strategy["name"], error=f"{type(exc).__name__}: {exc}")
                 row = _run_row("partitioned", strategy["name"], lv, tol, rec, build_s, pcfg,
                                level_cpu)
+                acc = pcfg["solver"]["acceleration"]
+                row["settings"] = " ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                                           for k, v in acc.items() if k != "type")
                 if rec.error:
                     failed = (tol, rec.error)
+                    row["failed_step_iterations"] = rec.failed_iterations
                 else:
                     row.update(self._errors(self.ref_error, "err_"))
                     row.update(quantity_errors(times, rec.quantities, self.ref["times"],
@@ -576,9 +704,24 @@ class Study:
         self.progress(f"  {row['kind']} {row['method']} level {row.get('level')} "
                       f"tol {row.get('tolerance', math.nan):g}: "
                       f"wall {row.get('wall_s', math.nan):.1f} s, "
-                      f"error {row.get('err_fields', math.nan):.3g}, {status[:120]}")
+                      f"cpu {row.get('cpu_s', math.nan):.1f} s, "
+                      f"error {row.get('err_fields', math.nan):.3g}, {status[:160]}")
         if self.comm.rank == 0:
             write_rows(self.rows, self.outdir / "study")
+            state = {"rows": self.rows, "discretisation_error":
+                     getattr(self, "discretisation_error", math.nan),
+                     "n_samples": self.n_samples, "period": self.period,
+                     "omegas": {"/".join(k): [v[0], str(v[1])] for k, v in self.omegas.items()}}
+            (self.outdir / "study_rows.json").write_text(json.dumps(state, default=float))
+
+
+def _acc_label(strategy: dict) -> str:
+    return strategy["name"].split("/")[1]
+
+
+def steps_of_first(cfg) -> float:
+    """The time of the first step (where the interface map is probed)."""
+    return cfg["time"]["start_time"] + cfg["time"]["dt"]
 
 
 # ------------------------------------------------------------------ output
@@ -593,7 +736,7 @@ def wasted_tolerances(rows, discretisation_error: float) -> list[str]:
     lines = []
     by_method = {}
     for r in rows:
-        if r["kind"] == "partitioned":
+        if r["kind"] == "partitioned" and "tolerance" in r:   # not the strategies not run
             by_method.setdefault(r["method"], []).append(r)
     for method, rs in by_method.items():
         rs = sorted(rs, key=lambda r: -r["tolerance"])  # loose -> tight
@@ -697,6 +840,8 @@ def write_report(study: Study):
     out = study.outdir
     write_rows(study.rows, out / "study")
     d = getattr(study, "discretisation_error", math.nan)
+    study.omegas = {"/".join(k) if isinstance(k, tuple) else k: (w, str(lam))
+                    for k, (w, lam) in study.omegas.items()}
     plot_pareto(study.rows, out / "study.png",
                 f"{study.cfg['scene']['name']}: error against wall time "
                 f"(labels: monolithic level, or coupling tolerance)", d)
@@ -709,24 +854,126 @@ def write_report(study: Study):
              + (" (--quick: every level one coarser than the scene's)" if study.shift else "")
              + ". "
              f"Strategies: {len(study.strategies)}, tolerances {list(study.tolerances)}, "
-             f"iteration cap {study.max_iterations} per step. Field errors over the "
-             f"last {study.period:g} s, {len(study.ref_error.snapshots)} samples, point "
+             f"iteration cap {study.max_iterations} per step, CPU budget {study.budget_s:g} s "
+             f"per run. Field errors over the "
+             f"last {study.period:g} s, {study.n_samples} samples, point "
              f"evaluation at the reference's dof coordinates.", "",
              f"Discretisation error of the partitioned runs' mesh and dt (monolithic level "
              f"{study.scene_level} vs reference, max over fields): **{d:.3e}**.", "",
              "Where the coupling error falls below it:", ""]
     lines += wasted_tolerances(study.rows, d)
+    if study.omegas:
+        lines += ["", "Relaxation factors (constant, Aitken's first, a quasi-Newton method's "
+                  f"first iteration): {OMEGA_FRACTION:g} x the largest stable constant factor "
+                  "of the dominant interface eigenvalue (power iteration):", ""]
+        lines += [f"* {k}: dominant eigenvalue {lam}, omega {w:.3g}" if w else
+                  f"* {k}: dominant eigenvalue {lam}: no stable constant factor"
+                  for k, (w, lam) in study.omegas.items()]
+    failed = [r for r in study.rows if r["kind"] == "partitioned"
+              and not str(r.get("status", "ok")).startswith(("ok", "not run"))]
+    if failed:
+        lines += ["", "Failed runs (not run at tighter tolerances):", ""]
+        lines += [f"* `{r['method']}` at tolerance {r['tolerance']:g}: {r['status'][:300]}"
+                  for r in failed]
+    if study.not_run:
+        lines += ["", f"Not run ({len(study.not_run)} strategies; `--strategies all` runs "
+                  "every one):", ""]
+        why = {}
+        for name, reason in study.not_run:
+            why.setdefault(reason, []).append(name)
+        for reason, names in why.items():
+            lines.append(f"* {reason}: " + ", ".join(f"`{n}`" for n in names))
+    if getattr(study, "elapsed", None):
+        lines += ["", f"Whole study: {study.elapsed[0]:.0f} s wall, {study.elapsed[1]:.0f} s "
+                  f"CPU ({study.workers} worker process(es))."]
     lines += ["", "Table: `study.md` / `study.csv`; figure: `study.png`."]
     (out / "study_summary.md").write_text("\n".join(lines) + "\n")
     return out / "study_summary.md"
 
 
-def run(cfg: dict, outdir: Path, quick: bool = False, **kw) -> Study:
+def run(cfg: dict, outdir: Path, quick: bool = False, workers: int = 1, argv=None,
+        **kw) -> Study:
+    """The study; with ``workers`` > 1 the strategies are split over that many
+    worker processes (``partitioned study ... --shard i/n``, ``argv`` = the
+    command line without the program name), each with its own copy of the
+    reference and the scene's level, and their rows are merged here."""
     outdir = Path(outdir)
     if MPI.COMM_WORLD.rank == 0:
         outdir.mkdir(parents=True, exist_ok=True)
+    t0 = _time.perf_counter()
     study = Study(cfg, outdir, quick=quick, **kw)
-    study.run()
+    if workers > 1:
+        _run_workers(study, workers, argv)
+    else:
+        c0 = _time.process_time()
+        study.run()
+        study.elapsed = (_time.perf_counter() - t0, _time.process_time() - c0)
+    study.workers = workers
     if MPI.COMM_WORLD.rank == 0:
         write_report(study)
     return study
+
+
+def _run_workers(study: Study, workers: int, argv):
+    """Run ``workers`` shards as subprocesses and merge their rows into ``study``:
+    the reference and monolithic rows of worker 0, every worker's strategies
+    (in the order of the strategy list), the not-run rows."""
+    import resource
+    import subprocess
+    import sys
+    if MPI.COMM_WORLD.size > 1:
+        raise ValueError("study: --workers > 1 runs its own processes; do not combine it "
+                         "with mpirun")
+    if argv is None:
+        raise ValueError("study: --workers needs the command line (argv) to start its workers")
+    t0 = _time.perf_counter()
+    procs = []
+    for i in range(workers):
+        wdir = study.outdir / f"worker_{i}"
+        wdir.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, "-m", "partitioned.cli", *argv, "--shard", f"{i}/{workers}",
+               "--output", str(wdir)]
+        log = open(wdir / "log.txt", "w")
+        procs.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log, wdir))
+        study.progress(f"study: worker {i} started ({wdir}/log.txt)")
+    codes = []
+    for p, log, wdir in procs:
+        codes.append(p.wait())
+        log.close()
+        study.progress(f"study: worker {wdir.name} finished with exit code {codes[-1]}")
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    study.elapsed = (_time.perf_counter() - t0, usage.ru_utime + usage.ru_stime)
+    states = [json.loads((wdir / "study_rows.json").read_text()) for _, _, wdir in procs
+              if (wdir / "study_rows.json").exists()]
+    if len(states) != workers or any(codes):
+        raise RuntimeError(f"study: a worker failed (exit codes {codes}); see "
+                           f"{study.outdir}/worker_*/log.txt")
+    head = [r for r in states[0]["rows"] if r["kind"] != "partitioned"]
+    order = {st["name"]: i for i, st in enumerate(strategies(study.cfg))}
+    part = [r for st in states for r in st["rows"] if r["kind"] == "partitioned"]
+    part.sort(key=lambda r: (order.get(r["method"], 0), -(r.get("tolerance") or 0)))
+    study.rows = head + part
+    study.discretisation_error = states[0]["discretisation_error"]
+    study.n_samples = states[0]["n_samples"]
+    study.period = states[0]["period"]
+    study.omegas = {k: tuple(v) for st in states for k, v in st["omegas"].items()}
+    study.strategies = [st for st in strategies(study.cfg)
+                        if st["name"] not in {n for n, _ in study.not_run}]
+    write_rows(study.rows, study.outdir / "study")
+
+
+def worker_argv(argv: list[str]) -> list[str]:
+    """The study's command line (program name removed) for its workers: without
+    ``--workers N`` and ``--output DIR`` (each worker gets its own)."""
+    out, skip = [], 0
+    for a in argv:
+        if skip:
+            skip -= 1
+            continue
+        if a in ("--workers", "--output"):
+            skip = 1
+            continue
+        if a.startswith(("--workers=", "--output=")):
+            continue
+        out.append(a)
+    return out

@@ -21,7 +21,6 @@ from partitioned import config as C
 from partitioned import study
 from partitioned.config import load_config
 
-pytestmark = [pytest.mark.fem, pytest.mark.slow]
 
 REGIME = ["time.dt=5e-4", "time.end_time=0.01", "parameters.storage_coefficient=1e-4",
           "parameters.slip_rate_coefficient=0.01", "solver.max_iterations=300"]
@@ -38,7 +37,7 @@ def result(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
     # the serial strategies with Dirichlet-Neumann transmission (the test budget)
     s = study.run(cfg, out, tolerances=TOLERANCES, strategy_filter=_serial_dn,
-                  progress=lambda *a: None)
+                  max_iterations=300, progress=lambda *a: None)
     return s, out
 
 
@@ -46,6 +45,8 @@ def _rows(s, kind, method=None):
     return [r for r in s.rows if r["kind"] == kind and (method is None or r["method"] == method)]
 
 
+@pytest.mark.fem
+@pytest.mark.slow
 def test_outputs_written(result):
     s, out = result
     for name in ("study.csv", "study.md", "study.png", "study_summary.md"):
@@ -54,6 +55,8 @@ def test_outputs_written(result):
     assert ref["status"] == "ok" and ref["loop_s"] > 0 and ref["setup_s"] > 0
 
 
+@pytest.mark.fem
+@pytest.mark.slow
 def test_finer_monolithic_level_is_more_accurate(result):
     s, _ = result
     levels = sorted(_rows(s, "monolithic"), key=lambda r: r["level"])
@@ -65,6 +68,8 @@ def test_finer_monolithic_level_is_more_accurate(result):
     assert icp[0] > icp[1] > icp[2], icp
 
 
+@pytest.mark.fem
+@pytest.mark.slow
 def test_coupling_error_falls_with_tolerance_to_the_floor(result):
     s, _ = result
     floor = s.discretisation_error
@@ -86,6 +91,8 @@ def test_coupling_error_falls_with_tolerance_to_the_floor(result):
     assert converged >= 2  # aitken and iqn-ils converge in this regime
 
 
+@pytest.mark.fem
+@pytest.mark.slow
 def test_report_names_the_wasted_tolerances(result):
     s, out = result
     text = (out / "study_summary.md").read_text()
@@ -113,3 +120,56 @@ def test_strategies_follow_the_schema(monkeypatch):
     for key, spec in transmissions.items():
         for choice in spec.choices or ():
             assert any(f"{key}={choice}" in n for n in got), (key, choice)
+
+
+def _cns():
+    return load_config("configs/cns.toml", [])
+
+
+def test_default_strategies_and_the_reasons_for_the_others():
+    """The default set is the serial scheme with one transmission on every
+    interface; every other strategy is listed with a reason, and 'all' runs
+    every one. (Study() only reads the config here: nothing is built.)"""
+    every = study.strategies(_cns())
+    default = study.Study(_cns(), "unused")
+    names = {s["name"] for s in default.strategies}
+    assert names and all(n.startswith("serial/") for n in names)
+    for n in names:   # one transmission choice on both interfaces
+        assert len({part.split("=")[1] for part in n.split("/")[-1].split("+")}) == 1, n
+    not_run = dict(default.not_run)
+    assert set(not_run) | names == {s["name"] for s in every}
+    assert not set(not_run) & names
+    assert all(why for why in not_run.values())
+    assert any(n.startswith("parallel/") for n in not_run)
+    assert len(study.Study(_cns(), "unused", strategy_filter="all").strategies) == len(every)
+
+
+def test_workers_share_the_strategies_out_exactly_once():
+    whole = [s["name"] for s in study.Study(_cns(), "unused", strategy_filter="all").strategies]
+    parts = [[s["name"] for s in study.Study(_cns(), "unused", strategy_filter="all",
+                                              shard=(i, 3)).strategies] for i in range(3)]
+    assert sorted(sum(parts, [])) == sorted(whole)
+    assert all(parts) and max(map(len, parts)) - min(map(len, parts)) <= 1
+
+
+def test_worker_command_line_drops_workers_and_output():
+    argv = ["study", "configs/cns.toml", "--workers", "2", "--quick", "--output", "x",
+            "--workers=3", "--output=y", "--strategies", "robin"]
+    assert study.worker_argv(argv) == ["study", "configs/cns.toml", "--quick", "--strategies",
+                                       "robin"]
+
+
+def test_acceleration_settings_of_a_strategy():
+    """A type other than the config's gets whole memory (quasi-Newton) and
+    the given omega; the config's own type keeps the config's values."""
+    cfg = load_config("configs/fluid_porous_box.toml", ["solver.acceleration.reuse=3"])
+    by_type = {s["solver"]["acceleration"]["type"]: s for s in study.strategies(cfg)
+               if s["name"].startswith("serial/") and "robin" not in s["name"]}
+    imvj = study.strategy_config(cfg, by_type["iqn-imvj"], omega=0.25)["solver"]["acceleration"]
+    for key, value in study.WHOLE_MEMORY.items():
+        assert imvj[key] == value, key
+    assert imvj["omega"] == 0.25
+    const = study.strategy_config(cfg, by_type["constant"], omega=0.25)["solver"]["acceleration"]
+    assert const == {"type": "constant", "omega": 0.25}
+    own = study.strategy_config(cfg, by_type["iqn-ils"], omega=0.25)["solver"]["acceleration"]
+    assert own["reuse"] == 3 and own["omega"] == C.ACCELERATION_SCHEMA["iqn-ils"]["omega"].default
