@@ -109,7 +109,7 @@ def cmd_study(args) -> int:
     s = study.run(cfg, outdir, quick=args.quick, tolerances=args.tolerances,
                   max_iterations=args.max_iterations, steps=args.steps, strategy_filter=keep,
                   budget_s=args.budget, shard=shard, workers=args.workers,
-                  argv=study.worker_argv(sys.argv[1:]))
+                  argv=study.worker_argv(sys.argv[1:]), report_only=args.report_only)
     if args.shard:
         return 0
     if MPI.COMM_WORLD.rank == 0:
@@ -200,6 +200,8 @@ def main(argv=None) -> int:
                    "--quick: 30)")
     p.add_argument("--workers", type=int, default=1,
                    help="worker processes the strategies are split over (default 1)")
+    p.add_argument("--report-only", action="store_true",
+                   help="write the summary and figures again from the rows in --output")
     p.add_argument("--shard", help=argparse.SUPPRESS)  # I/N: one worker of --workers N
     p.add_argument("--output", help="directory (default: <output.directory>/study)")
     p.set_defaults(func=cmd_study)

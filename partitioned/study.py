@@ -756,8 +756,9 @@ def wasted_tolerances(rows, discretisation_error: float) -> list[str]:
             continue
         tighter = [r for r in ok if r["tolerance"] < below["tolerance"]]
         extra = (f"; the tightest ({tighter[-1]['tolerance']:g}) costs "
-                 f"{tighter[-1]['wall_s'] - below['wall_s']:+.1f} s more for no visible gain"
-                 if tighter else "")
+                 f"{tighter[-1]['cpu_s'] - below['cpu_s']:+.1f} s CPU "
+                 f"({tighter[-1]['wall_s'] - below['wall_s']:+.1f} s wall) more for no "
+                 f"visible gain" if tighter else "")
         lines.append(f"* `{method}`: coupling error {below['coupling_error_fields']:.2e} < "
                      f"discretisation error {discretisation_error:.2e} from tolerance "
                      f"{below['tolerance']:g} on{extra}")
@@ -775,12 +776,15 @@ def pareto_front(points):
     return front
 
 
-def plot_pareto(rows, png: Path, title: str, discretisation_error: float = math.nan):
+def plot_pareto(rows, png: Path, title: str, discretisation_error: float = math.nan,
+                time_key: str = "wall_s"):
     """Left: field error against the fine reference over wall time (log-log),
     one marker per method, the Pareto front dashed. Right: the partitioned
     runs' coupling error (against the monolithic solve of the same
     discretisation) over wall time, with the discretisation error as a line.
-    Failed runs are listed under the axes with their messages."""
+    Failed runs are listed under the axes with their messages. ``time_key``:
+    ``wall_s`` or ``cpu_s`` (this process's CPU time: on a loaded machine the
+    wall time says little)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -791,8 +795,8 @@ def plot_pareto(rows, png: Path, title: str, discretisation_error: float = math.
     markers = "osD^v<>pP*Xh"
     points = []
     for i, m in enumerate(methods):
-        rs = sorted((r for r in ok if r["method"] == m), key=lambda r: r["wall_s"])
-        x = [r["wall_s"] for r in rs]
+        rs = sorted((r for r in ok if r["method"] == m), key=lambda r: r[time_key])
+        x = [r[time_key] for r in rs]
         style = dict(marker=markers[i % len(markers)], ms=7, lw=0.8, alpha=0.85, label=m)
         y = [max(r["err_fields"], 1e-16) for r in rs]
         line, = ax.loglog(x, y, **style)
@@ -821,10 +825,11 @@ def plot_pareto(rows, png: Path, title: str, discretisation_error: float = math.
                         f"{str(r['status'])[:110]}" for r in failed[:14])
         fig.text(0.01, 0.005, "failed (see study.md):\n" + txt, fontsize=6.5, va="bottom",
                  color="firebrick", family="monospace")
-    ax.set_xlabel("wall time: set-up + time loop [s]")
+    what = "wall time" if time_key == "wall_s" else "CPU time"
+    ax.set_xlabel(f"{what}: set-up + time loop [s]")
     ax.set_ylabel("max relative L2 field error vs fine reference (last cycle)")
     ax.set_title(title, fontsize=9)
-    bx.set_xlabel("wall time: set-up + time loop [s]")
+    bx.set_xlabel(f"{what}: set-up + time loop [s]")
     bx.set_ylabel("coupling error: max relative L2 vs monolithic, same mesh and dt")
     bx.set_title("labels: coupling tolerance", fontsize=9)
     for a in (ax, bx):
@@ -842,9 +847,11 @@ def write_report(study: Study):
     d = getattr(study, "discretisation_error", math.nan)
     study.omegas = {"/".join(k) if isinstance(k, tuple) else k: (w, str(lam))
                     for k, (w, lam) in study.omegas.items()}
-    plot_pareto(study.rows, out / "study.png",
-                f"{study.cfg['scene']['name']}: error against wall time "
-                f"(labels: monolithic level, or coupling tolerance)", d)
+    for key, png, what in (("wall_s", "study.png", "wall time"),
+                           ("cpu_s", "study_cpu.png", "CPU time")):
+        plot_pareto(study.rows, out / png,
+                    f"{study.cfg['scene']['name']}: error against {what} "
+                    f"(labels: monolithic level, or coupling tolerance)", d, key)
     ref = study.rows[0]
     lines = [f"# Error against run time: {study.cfg['scene']['name']}", "",
              f"Reference: monolithic, mesh size x{ref['mesh_size']:g} of the scene's and dt = "
@@ -886,13 +893,14 @@ def write_report(study: Study):
     if getattr(study, "elapsed", None):
         lines += ["", f"Whole study: {study.elapsed[0]:.0f} s wall, {study.elapsed[1]:.0f} s "
                   f"CPU ({study.workers} worker process(es))."]
-    lines += ["", "Table: `study.md` / `study.csv`; figure: `study.png`."]
+    lines += ["", "Table: `study.md` / `study.csv`; figures: `study.png` (wall time), "
+              "`study_cpu.png` (CPU time)."]
     (out / "study_summary.md").write_text("\n".join(lines) + "\n")
     return out / "study_summary.md"
 
 
 def run(cfg: dict, outdir: Path, quick: bool = False, workers: int = 1, argv=None,
-        **kw) -> Study:
+        report_only: bool = False, **kw) -> Study:
     """The study; with ``workers`` > 1 the strategies are split over that many
     worker processes (``partitioned study ... --shard i/n``, ``argv`` = the
     command line without the program name), each with its own copy of the
@@ -902,7 +910,14 @@ def run(cfg: dict, outdir: Path, quick: bool = False, workers: int = 1, argv=Non
         outdir.mkdir(parents=True, exist_ok=True)
     t0 = _time.perf_counter()
     study = Study(cfg, outdir, quick=quick, **kw)
-    if workers > 1:
+    timing = outdir / "study_time.json"
+    if report_only:   # the figures and summary again, from the rows written
+        dirs = sorted(outdir.glob("worker_*")) or [outdir]
+        merge_workers(study, dirs)
+        workers = len(dirs)
+        if timing.exists():
+            study.elapsed = tuple(json.loads(timing.read_text()))
+    elif workers > 1:
         _run_workers(study, workers, argv)
     else:
         c0 = _time.process_time()
@@ -910,6 +925,8 @@ def run(cfg: dict, outdir: Path, quick: bool = False, workers: int = 1, argv=Non
         study.elapsed = (_time.perf_counter() - t0, _time.process_time() - c0)
     study.workers = workers
     if MPI.COMM_WORLD.rank == 0:
+        if not report_only:
+            timing.write_text(json.dumps(study.elapsed))
         write_report(study)
     return study
 
@@ -943,11 +960,15 @@ def _run_workers(study: Study, workers: int, argv):
         study.progress(f"study: worker {wdir.name} finished with exit code {codes[-1]}")
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     study.elapsed = (_time.perf_counter() - t0, usage.ru_utime + usage.ru_stime)
-    states = [json.loads((wdir / "study_rows.json").read_text()) for _, _, wdir in procs
-              if (wdir / "study_rows.json").exists()]
-    if len(states) != workers or any(codes):
+    if any(codes):
         raise RuntimeError(f"study: a worker failed (exit codes {codes}); see "
                            f"{study.outdir}/worker_*/log.txt")
+    merge_workers(study, [wdir for _, _, wdir in procs])
+
+
+def merge_workers(study: Study, dirs):
+    """``study``'s rows from its workers' ``study_rows.json`` in ``dirs``."""
+    states = [json.loads((Path(d) / "study_rows.json").read_text()) for d in dirs]
     head = [r for r in states[0]["rows"] if r["kind"] != "partitioned"]
     order = {st["name"]: i for i, st in enumerate(strategies(study.cfg))}
     part = [r for st in states for r in st["rows"] if r["kind"] == "partitioned"]
@@ -957,8 +978,10 @@ def _run_workers(study: Study, workers: int, argv):
     study.n_samples = states[0]["n_samples"]
     study.period = states[0]["period"]
     study.omegas = {k: tuple(v) for st in states for k, v in st["omegas"].items()}
-    study.strategies = [st for st in strategies(study.cfg)
-                        if st["name"] not in {n for n, _ in study.not_run}]
+    ran = {r["method"] for r in part if "tolerance" in r}
+    study.not_run = [(n, why) for n, why in study.not_run if n not in ran]
+    study.rows = head + [r for r in part if "tolerance" in r or r["method"] not in ran]
+    study.strategies = [st for st in strategies(study.cfg) if st["name"] in ran]
     write_rows(study.rows, study.outdir / "study")
 
 
