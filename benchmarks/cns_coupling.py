@@ -45,9 +45,9 @@ from partitioned.timeloop import make_solver, steps_of
 COLUMNS = ["method", "transmission", "scheme", "acceleration", "status", "steps",
            "first_step_iterations", "mean_iterations_after_cycle", "max_iterations_after_cycle",
            "seconds_per_step_after_cycle", "cpu_seconds_per_step_after_cycle",
-           "ratio_per_step_to_monolithic", "setup_seconds",
+           "ratio_per_step_to_monolithic", "cpu_ratio_per_step_to_monolithic", "setup_seconds",
            "setup_sweeps_seconds", "run_seconds_incl_setup", "cpu_run_seconds_incl_setup",
-           "ratio_run_to_monolithic", "jv_products_first_step",
+           "ratio_run_to_monolithic", "cpu_ratio_run_to_monolithic", "jv_products_first_step",
            "jv_products_per_step_after_cycle",
            "max_rel_difference", "iterations_of_steps"]
 
@@ -192,6 +192,7 @@ def main():
     # "after the first cycle"; in a run shorter than that: after the first step
     after = slice(n_cycle if len(mono["its"]) > n_cycle else 1, None)
     mono_step = float(np.mean(mono["secs"][after]))
+    mono_cpu_step = float(np.mean(mono["cpus"][after]))
     rows = [{"method": "monolithic", "status": mono["status"], "steps": len(mono["its"]),
              "first_step_iterations": 1, "seconds_per_step_after_cycle": mono_step,
              "cpu_seconds_per_step_after_cycle": float(np.mean(mono["cpus"][after])),
@@ -205,8 +206,19 @@ def main():
         todo = [next(s for s in todo if s[0] == m) for m in args.methods]
     if root:
         print("strategies:", ", ".join(s[0] for s in todo), flush=True)
-    for name, label, tcfg, scheme, acc in [(None,) * 5] + todo:   # None: the monolithic row
-        if name is not None:
+    # None: the monolithic row; "again": the monolithic run repeated at the end, which shows
+    # how much the machine's load drifted while the partitioned methods ran
+    for name, label, tcfg, scheme, acc in [(None,) * 5] + todo + [("again",) * 5]:
+        if name == "again":
+            again = run(compare.variant_config(cfg, "monolithic"), problem, initial, n_cycle)
+            rows.append({"method": "monolithic (again, after the others)",
+                         "status": again["status"], "steps": len(again["its"]),
+                         "seconds_per_step_after_cycle": float(np.mean(again["secs"][after])),
+                         "cpu_seconds_per_step_after_cycle": float(np.mean(again["cpus"][after])),
+                         "setup_seconds": again["setup"],
+                         "run_seconds_incl_setup": again["total"],
+                         "cpu_run_seconds_incl_setup": again["cpu_total"]})
+        elif name is not None:
             acc = acc() if callable(acc) else acc
             mcfg = compare.variant_config(tcfg, "partitioned", scheme, acc)
             r = run(mcfg, problem, initial, n_cycle, args.budget_seconds)
@@ -217,14 +229,19 @@ def main():
                    "first_step_iterations": its[0] if its else "",
                    "setup_seconds": r["setup"], "jv_products_first_step": r["jv"][0] if r["jv"] else "",
                    # of the set-up, the homogeneous sweeps (the rest: LU of I - J, gathers)
-                   "setup_sweeps_seconds": r["lin"][0] if r["lin"] and r["setup"] else "",
+                   "setup_sweeps_seconds": r["lin"][0] if r["lin"] and acc.get("jacobian")
+                   == "assembled" else "",
                    "iterations_of_steps": " ".join(map(str, its[:8])) + (" ..." if len(its) > 8
                                                                         else "")}
             if r["status"] == "ok":
                 total = r["total"] + t_factor
                 step = float(np.mean(r["secs"][after]))
-                row.update(cpu_seconds_per_step_after_cycle=float(np.mean(r["cpus"][after])),
-                           cpu_run_seconds_incl_setup=r["cpu_total"] + c_factor)
+                cpu_step = float(np.mean(r["cpus"][after]))
+                row.update(cpu_seconds_per_step_after_cycle=cpu_step,
+                           cpu_ratio_per_step_to_monolithic=cpu_step / mono_cpu_step,
+                           cpu_run_seconds_incl_setup=r["cpu_total"] + c_factor,
+                           cpu_ratio_run_to_monolithic=(r["cpu_total"] + c_factor)
+                           / mono["cpu_total"])
                 row.update(mean_iterations_after_cycle=float(np.mean(its[after])),
                            max_iterations_after_cycle=int(max(its[after])),
                            seconds_per_step_after_cycle=step,
