@@ -23,8 +23,15 @@ largest stable factor of the interface spectrum's dominant eigenvalue
 appended to ``cns_coupling.csv`` as they finish; ``cns_coupling.md`` at the
 end.
 
-    .venv-py3.11/bin/python benchmarks/cns_coupling.py [--cycles 2] [--methods serial/interface-newton(assembled) ...]
-        [--max-iterations 3000] [--set section.key=value ...] [--output results/benchmarks/cns_coupling]
+Quasi-Newton rows keep every column; IQN-ILS also with ``reuse = 20`` (the
+bounded memory of issue 8) and IQN-IMVJ with each restart mode. Every row has
+CPU as well as wall seconds (and ratios of both): on a shared machine the wall
+time says little. ``--budget-seconds`` stops a method after the step that
+exceeds that CPU time (the row says so). The monolithic run is repeated at
+the end, so that a drift of the machine's load shows.
+
+    .venv-py3.11/bin/python benchmarks/cns_coupling.py [--cycles 2] [--methods dirichlet-neumann/serial/interface-newton(assembled) ...]
+        [--max-iterations 3000] [--budget-seconds S] [--set section.key=value ...] [--output results/benchmarks/cns_coupling]
 """
 from __future__ import annotations
 
@@ -75,7 +82,10 @@ def strategies(cfg, omegas):
                             "filter_threshold": 1e-8, "scaling": "frozen"}
                     accs = [(typ, {"type": typ, **{k: v for k, v in keep.items()
                                                    if k in ACCELERATION_SCHEMA[typ]}})]
-                    if "reuse" in ACCELERATION_SCHEMA[typ]:  # issue 8: bounded memory
+                    if "restart" in ACCELERATION_SCHEMA[typ]:
+                        for restart in ACCELERATION_SCHEMA[typ]["restart"].choices[1:]:
+                            accs.append((f"{typ}({restart})", {**accs[0][1], "restart": restart}))
+                    elif "reuse" in ACCELERATION_SCHEMA[typ]:  # issue 8: bounded memory
                         accs.append((f"{typ}(reuse=20)", {**accs[0][1], "reuse": 20}))
                 for name, acc in accs:
                     out.append((f"{label}/{scheme}/{name}", label, tcfg, scheme, acc))
@@ -84,16 +94,17 @@ def strategies(cfg, omegas):
 
 def run(cfg, problem, initial, n_cycle, budget=None):
     """One whole run; returns a dict of per-step figures (or the error). With
-    ``budget`` [s of wall time] the run stops after the step that exceeds it
-    (status says so; the figures are those of the steps done)."""
+    ``budget`` [s of this process's CPU time: on a shared machine the wall time
+    says little] the run stops after the step that exceeds it (status says so;
+    the figures are those of the steps done)."""
     initial.restore()
     t0, c0 = time.perf_counter(), time.process_time()
     solver = make_solver(cfg, problem, None)
     its, secs, cpus, sols, jv, lin, status = [], [], [], [], [], [], "ok"
     for k, t in enumerate(steps_of(cfg)):
-        if budget is not None and time.perf_counter() - t0 > budget:
+        if budget is not None and time.process_time() - c0 > budget:
             status = (f"stopped by --budget-seconds {budget:g} after {k} steps "
-                      f"({time.perf_counter() - t0:.0f} s wall)")
+                      f"({time.process_time() - c0:.0f} s CPU, {time.perf_counter() - t0:.0f} s wall)")
             break
         t1, c1 = time.perf_counter(), time.process_time()
         try:
@@ -138,7 +149,7 @@ def main():
                     "'monolithic' always runs)")
     ap.add_argument("--max-iterations", type=int, default=3000)
     ap.add_argument("--budget-seconds", type=float, default=None,
-                    help="stop a method after the step that exceeds this wall time (its row "
+                    help="stop a method after the step that exceeds this CPU time (its row "
                     "says so and gives the figures of the steps done)")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--output", default="results/benchmarks/cns_coupling")
