@@ -173,3 +173,19 @@ def test_acceleration_settings_of_a_strategy():
     assert const == {"type": "constant", "omega": 0.25}
     own = study.strategy_config(cfg, by_type["iqn-ils"], omega=0.25)["solver"]["acceleration"]
     assert own["reuse"] == 3 and own["omega"] == C.ACCELERATION_SCHEMA["iqn-ils"]["omega"].default
+
+
+@pytest.mark.fem
+@pytest.mark.slow
+def test_a_run_over_its_cpu_budget_stops_and_is_not_repeated(tmp_path):
+    """A budget below one step's CPU time stops the run after its first step
+    with a message naming the step and the budget; the tighter tolerance is
+    then not run (the bound that keeps the cns study within 30 minutes)."""
+    cfg = load_config("configs/fluid_porous_box.toml", REGIME)
+    s = study.run(cfg, tmp_path, tolerances=(1e-3, 1e-9), budget_s=1e-9,
+                  strategy_filter=lambda n: n.startswith("serial/iqn-ils/") and "robin" not in n,
+                  max_iterations=300, progress=lambda *a: None)
+    first, second = _rows(s, "partitioned", s.strategies[0]["name"])
+    assert first["status"].startswith("OverBudget: over budget: stopped after step 0 of 20"), first
+    assert first["steps"] == 1
+    assert second["status"].startswith("not run: failed at tolerance 0.001 (OverBudget"), second
