@@ -83,8 +83,8 @@ class CoupledProblem:
         for name, sub in self.subsolvers.items():
             q.update({f"{name}.{k}": v for k, v in sub.quantities().items()})
         fluid = self.subsolvers.get("fluid")
-        if fluid is not None and fluid.terms.get("injection"):
-            q["fluid.injection_rate_ml_per_s"] = 1e6 * fluid.injection_rate(t)
+        if fluid is not None and fluid.terms.injection:
+            q["fluid.injection_rate_ml_per_s"] = 1e6 * fluid.terms.injection_rate(t)
         if self.valve is not None:
             q["valve.absorption_rate_ml_per_s"] = 1e6 * self.valve.rate(self.absorption_pressure())
         return q

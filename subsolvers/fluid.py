@@ -1,5 +1,25 @@
-"""CSF subsolver: unsteady Stokes-Brinkman on Omega^f (seed eqs. CSF-COLM/COM,
-Appendix weak-CSF and coupled weak form; docs/architecture.md).
+"""CSF subsolver: unsteady Stokes-Brinkman on Omega^f (docs/model.md §2,
+docs/architecture.md for the block protocol).
+
+The model is that of Z. Li, K. Feng, H. Gomez, "Mechanistic multiphysics
+modeling reveals how blood pulsation drives CSF flow, pressure, and brain
+deformation under physiological and injection conditions" (manuscript, Purdue
+University), *the seed*. Its equations are cited as ``[seed (n)]``, numbered
+as the manuscript's source numbers them (sub-equations lettered, the
+finite-element appendix restarting at (B1)):
+
+    (1a) momentum     rho du/dt - div sigma^f + S^f = 0
+    (1b) continuity   div u = s
+    (2)  stress       sigma^f = -p I + mu (grad u + grad u^T)
+    (3)  Brinkman     S^f = mu [n^c n^c / kappa^l + (I - n^c n^c) / kappa^t] u
+                      in the trabecular regions, n^c of Appendix B.5
+    (4)  kappa^l, kappa^t (foundation.parameters.trabecular_permeabilities)
+    (10a) u^f = u^d on Gamma^d     (10b) sigma^f n^f + t^f = 0 on Gamma^d
+    (11a) flux, (11c) n.sigma^f.n = -p^p, (11d) Beavers-Joseph-Saffman on Sigma
+    (15) no slip on Gamma^r and Gamma^e
+    (16) s^injt = Q^injt / V^injt      (18) s^absp = Q^absp / V^absp, a sink
+    (19) s = s^injt in Omega^{f,injt}, -s^absp in Omega^{f,absp} (sign: docs/model.md)
+    (B1) the weak form
 
 Unknowns x = (u^f, p^f) in the Taylor-Hood space P2 vector / P1; backward Euler
 with a fixed dt. One step solves the block rows (base.py)
@@ -10,7 +30,7 @@ with the weak form (all integrals carry the coordinate weight ``c.r``; the
 factor 2*pi of axisymmetric mode is left out of every row and put back in
 physical quantities through ``c.revolution``)
 
-    rho/dt (u, v) + 2 mu (eps(u), eps(v)) + (S u, v)_{Omega^{f,c}}
+    rho/dt (u, v) + 2 mu (eps(u), eps(v)) + (S u, v)_{trabecular}
         - (p, div v) - (q, div u)
         + (gamma mu / sqrt(kappa)) <P_tau u, v>_Sigma                 [A]
         + <p^p n^f, v>_Sigma - (gamma mu/sqrt(kappa)) <P_tau v^p, v>_Sigma   [B y]
@@ -18,8 +38,10 @@ physical quantities through ``c.revolution``)
       (absorption sink: + (Q^absp / V^absp)(q, chi_absp) moved to B y)
 
 which is symmetric in (u, p) ("-p div v" and "-q div u").  Pressures are
-*deviations* from the rest pressure p_0 (docs/model.md §3); the quantities of
+*deviations* from the rest pressure p_0 (docs/model.md §1); the quantities of
 interest and the ``absorption_pressure`` output add p_0 back (absolute Pa).
+Which terms are on is a :class:`FluidTerms` (the constructor also takes a
+plain mapping of its field names).
 
 Dirichlet conditions (rows of A are identity rows, rows of every B are zero):
 no-slip on rigid_wall, dura_end and wall (and on Sigma / Gamma^d when the
@@ -47,9 +69,12 @@ weak form of +sigma^f n^f (n^f the fluid's outward normal), i.e. minus the
 force the CSF exerts on the dura (R = -<t^f, v> in the seed's notation).  The
 dura adds R to its left side (subtracts it from its rhs): dura rows + R are
 then exactly the seed's shared-velocity (monolithic) rows at Gamma^d.
+
+:class:`FluidRobinRows` gives the same fluid's rows under Robin transmission.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Callable, Mapping
 
@@ -71,9 +96,59 @@ from subsolvers.base import (CouplingInput, CouplingOutput, MissingTagError, Sub
                              Subsolver, assemble_matrix, assemble_vector, require_tags,
                              tag_present, zero_rows)
 from subsolvers.coordinates import Coordinates
+from subsolvers.terms import Terms
 
 NO_SLIP_TAGS = ("rigid_wall", "dura_end", "wall")
+OPEN_TAGS = ("open_cranial", "open_caudal")
 CROSS_SECTIONS = ("foramen_magnum",) + tuple(f"level_{lv}" for lv in T.SPINAL_LEVELS)
+
+
+@dataclasses.dataclass(frozen=True)
+class FluidTerms(Terms):
+    """What the fluid's rows contain. A ``None`` switch is decided from the
+    mesh tags by :class:`FluidSolver` ("on iff the mesh carries the tag");
+    ``FluidSolver.terms`` holds the decided copy."""
+
+    owner = "fluid"
+
+    #: [switch] Brinkman drag S^f [seed (3)] in ``trabecular_regions``; None: on iff the
+    #: mesh has cranial_sas (or absorption) cells; needs rigid_wall facets for n^c
+    trabecular_resistance: bool | None = None
+    #: names of ``foundation.tags.REGIONS`` holding the drag and n^c; add "cisterns"
+    #: for the seed's trabecular SAS throughout
+    trabecular_regions: tuple = ("cranial_sas",)
+    #: [switch] injection source s^injt [seed (16)] in the injection cells; None: on iff
+    #: the mesh has them
+    injection: bool | None = None
+    #: Q^injt(t) [m^3/s], a callable t [s] -> rate given by the builder (a time
+    #: signal, not a fluid property); needed when ``injection`` is on
+    injection_rate: Callable[[float], float] | None = None
+    #: [switch] absorption sink s^absp [seed (18)], rate from the 0D input
+    #: ``absorption_rate`` [m^3/s]; None: on iff the mesh has absorption cells
+    absorption: bool | None = None
+    #: [switch] couple to the porous tissue on Sigma [seed (11)]; False makes Sigma a
+    #: no-slip wall; None: on iff the mesh has sigma_* facets
+    sigma: bool | None = None
+    #: [switch] take u^d as Dirichlet data on Gamma^d [seed (10a)]; False makes Gamma^d a
+    #: no-slip wall; None: on iff the mesh has dura facets
+    dura: bool | None = None
+    #: {open tag: f} prescribed normal traction n.sigma^f.n = f(t) [Pa], f a callable
+    #: t [s] -> Pa, on open_cranial / open_caudal (an outside pressure deviation P
+    #: gives f = -P); open ends without an entry are traction-free
+    traction: Mapping[str, Callable[[float], float]] = dataclasses.field(default_factory=dict)
+    #: [switch] velocity components normal to the axial direction vanish on the open
+    #: ends (fully developed flow; exact Poiseuille/Womersley with the symmetric
+    #: gradient, whose natural condition also sets the shear traction)
+    open_parallel_flow: bool = False
+    #: index of the caudocranial coordinate: flow rates [m^3/s] are positive along
+    #: +x[axial_direction]; 2 for a 3D geometry built with z up
+    axial_direction: int = 1
+    #: [switch] pin p = 0 at one deterministic P1 dof (the lexicographically smallest
+    #: vertex) when nothing else fixes the pressure level (otherwise such a scene raises)
+    pin_pressure: bool = False
+    #: VERIFICATION ONLY: a pair (f, {facet tag: g}) of UFL mesh-vector expressions
+    #: [N/m^3, Pa] adding the body force (f, v) and tractions <g, v>_tag to b
+    verification_forcing: tuple | None = None
 
 
 class FluidSolver(Subsolver):
@@ -87,37 +162,8 @@ class FluidSolver(Subsolver):
         missing names take the Table 1 defaults. ``fluid_density = 0`` gives
         steady Stokes-Brinkman rows (used by the verification tests).
     dt : time step [s].
-    terms : mapping of switches (defaults in brackets: "present" means "on iff
-        the mesh carries the tag"):
-
-        * ``trabecular_resistance`` (alias ``brinkman``) [present cranial_sas /
-          absorption cells] - needs rigid_wall facets for n^c;
-        * ``trabecular_regions`` [("cranial_sas",)]: the regions (names of
-          ``foundation.tags.REGIONS``) where the Brinkman drag and n^c live;
-          add "cisterns" for the seed's trabecular SAS throughout;
-        * ``injection`` [present injection cells]; ``absorption`` [present
-          absorption cells] (0D input ``absorption_rate``);
-        * ``sigma`` [present sigma_* facets]: True couples to the porous
-          solver, False makes Sigma a no-slip wall;
-        * ``dura`` [present dura facets]: True takes u^d as Dirichlet data,
-          False makes Gamma^d a no-slip wall;
-        * ``traction``: {open tag: f(t)} prescribed normal traction
-          n.sigma^f.n = f(t) [Pa] on open_cranial/open_caudal (an outside
-          pressure deviation P gives f = -P); open ends without an entry are
-          traction-free;
-        * ``open_parallel_flow`` [False]: velocity components normal to the
-          axial direction vanish on the open ends (fully developed inflow/
-          outflow; needed for exact Poiseuille/Womersley with the symmetric
-          gradient, whose natural condition also sets the shear traction);
-        * ``axial_direction`` [1]: index of the caudocranial coordinate
-          (flow rates are positive along +x[axial]; set 2 for a 3D geometry
-          built with z up);
-        * ``pin_pressure`` [False]: pin p = 0 at one deterministic P1 dof
-          (the lexicographically smallest vertex) when nothing else fixes
-          the pressure level; without it such a scene raises ValueError;
-        * ``verification_forcing`` [None]: VERIFICATION ONLY, a pair
-          ``(f, {facet tag: g})`` of UFL mesh-vector expressions, adding the
-          body force (f, v) and tractions <g, v>_tag to b (time-independent).
+    terms : a :class:`FluidTerms`, a mapping of its field names, or None (all
+        defaults); an unknown name raises ValueError listing the known ones.
     petsc_options : extra options for the direct solver.
     """
 
@@ -126,194 +172,214 @@ class FluidSolver(Subsolver):
     field_names = ("velocity", "pressure")
 
     def __init__(self, submesh: SubmeshData, mode: str, params: Mapping, dt: float,
-                 terms: Mapping | None = None, petsc_options=None):
+                 terms: FluidTerms | Mapping | None = None, petsc_options=None):
         super().__init__(petsc_options)
+        self._mesh_and_tags(submesh, mode, params, dt)
+        self.terms = self._decided_terms(FluidTerms.of(terms))
+        self._check_scene()
+        self._spaces()
+        self._boundary_conditions()
+        a = self._forms()
+        self._rhs_vectors()
+        self._coupling_blocks(a)
+        self._quantity_vectors()
+
+    # ====================================================== construction
+    def _mesh_and_tags(self, submesh, mode, params, dt):
+        """The mesh with its coordinates, measures and the Sigma / open-end
+        tags it carries; the parameters and dt."""
         self.submesh = submesh
         self.mesh = mesh = submesh.mesh
         self.comm = mesh.comm
-        self.c = c = Coordinates(mesh, mode)
-        self.mode = c.mode
+        self.c = Coordinates(mesh, mode)
+        self.mode = self.c.mode
         self.dt = float(dt)
         self.params = {**PAR.DEFAULTS, **dict(params)}
-        terms = dict(terms or {})
-        if "brinkman" in terms and "trabecular_resistance" not in terms:
-            terms["trabecular_resistance"] = terms.pop("brinkman")
-        self.cell_tags, self.facet_tags = ct, ft = submesh.cell_tags, submesh.facet_tags
-        gdim = mesh.geometry.dim
-        self.gdim = gdim
+        self.cell_tags, self.facet_tags = submesh.cell_tags, submesh.facet_tags
+        self.gdim = mesh.geometry.dim
         tdim = mesh.topology.dim
-        fdim = tdim - 1
-        mesh.topology.create_connectivity(fdim, tdim)
-        mesh.topology.create_connectivity(tdim, fdim)
+        self.fdim = tdim - 1
+        mesh.topology.create_connectivity(self.fdim, tdim)
+        mesh.topology.create_connectivity(tdim, self.fdim)
+        self._dx = ufl.Measure("dx", domain=mesh, subdomain_data=self.cell_tags)
+        self._ds = ufl.Measure("ds", domain=mesh, subdomain_data=self.facet_tags)
+        self._dS = ufl.Measure("dS", domain=mesh, subdomain_data=self.facet_tags)
+        self._n = ufl.FacetNormal(mesh)   # n^f, the fluid's outward unit normal
+        self.sigma_tags = [s for s in T.SIGMA if self._has_facet(s)]
+        self.open_tags = [s for s in OPEN_TAGS if self._has_facet(s)]
 
-        has_cell = lambda name: ct is not None and tag_present(ct, T.CELL[name])  # noqa: E731
-        has_facet = lambda name: ft is not None and tag_present(ft, T.FACET[name])  # noqa: E731
-        self.has_facet = has_facet
+    def _decided_terms(self, terms: FluidTerms) -> FluidTerms:
+        """``terms`` with every None switch decided from the mesh tags."""
+        def decide(value, present):
+            return bool(present if value is None else value)
+        return terms.replace(
+            trabecular_resistance=decide(terms.trabecular_resistance, self._cranial_present()),
+            injection=decide(terms.injection, self._has_cell("injection")),
+            absorption=decide(terms.absorption, self._has_cell("absorption")),
+            sigma=decide(terms.sigma, bool(self.sigma_tags)),
+            dura=decide(terms.dura, self._has_facet("dura")),
+            open_parallel_flow=bool(terms.open_parallel_flow),
+            pin_pressure=bool(terms.pin_pressure),
+            traction=dict(terms.traction),
+            axial_direction=int(terms.axial_direction),
+            trabecular_regions=tuple(terms.trabecular_regions))
 
-        cranial_present = any(has_cell(n) for n in T.REGIONS["cranial_sas"])
-        self.terms = {
-            "trabecular_resistance": bool(terms.get("trabecular_resistance", cranial_present)),
-            "injection": bool(terms.get("injection", has_cell("injection"))),
-            "absorption": bool(terms.get("absorption", has_cell("absorption"))),
-            "sigma": bool(terms.get("sigma", any(has_facet(s) for s in T.SIGMA))),
-            "dura": bool(terms.get("dura", has_facet("dura"))),
-            "open_parallel_flow": bool(terms.get("open_parallel_flow", False)),
-            "pin_pressure": bool(terms.get("pin_pressure", False)),
-        }
-        self.traction_functions: dict[str, Callable[[float], float]] = dict(terms.get("traction", {}))
-        #: Q^injt(t) [m^3/s], given by the builder (a time signal, not a fluid property)
-        self.injection_rate: Callable[[float], float] | None = terms.get("injection_rate")
-        self.axial = int(terms.get("axial_direction", 1))
-        self.trabecular_regions = tuple(terms.get("trabecular_regions", ("cranial_sas",)))
-        verification = terms.get("verification_forcing")
-        known = {"trabecular_resistance", "injection", "absorption", "sigma", "dura",
-                 "open_parallel_flow", "pin_pressure", "traction", "axial_direction",
-                 "verification_forcing", "trabecular_regions", "injection_rate"}
-        unknown = set(terms) - known
-        if unknown:
-            raise ValueError(f"fluid: unknown terms {sorted(unknown)}; known: {sorted(known)}")
-
-        # ------------------------------------------------ tag requirements
-        if self.terms["trabecular_resistance"]:
-            if not cranial_present:
+    def _check_scene(self):
+        """Refuse (before any assembly) terms whose tags or data are missing,
+        and a pressure determined only up to a constant."""
+        terms, ct, ft = self.terms, self.cell_tags, self.facet_tags
+        if terms.trabecular_resistance:
+            if not self._cranial_present():
                 raise MissingTagError("fluid: trabecular_resistance is on but the mesh has no cell "
                                       "tag 'cranial_sas' (value %d)" % T.CELL["cranial_sas"])
             require_tags("fluid (trabecular direction n^c)", ft, ["rigid_wall"], "facet")
-        if self.terms["injection"]:
+        if terms.injection:
             require_tags("fluid (injection)", ct, ["injection"], "cell")
-            if self.injection_rate is None:
+            if terms.injection_rate is None:
                 raise ValueError("fluid: the injection term is on but no terms['injection_rate'] "
                                  "(a callable t -> Q^injt [m^3/s]) was given")
-        if self.terms["absorption"]:
+        if terms.absorption:
             require_tags("fluid (absorption)", ct, ["absorption"], "cell")
-        if self.terms["dura"]:
+        if terms.dura:
             require_tags("fluid (dura coupling)", ft, ["dura"], "facet")
-        if c.axisymmetric and _touches_axis(mesh):
+        if self.c.axisymmetric and _touches_axis(self.mesh):
             require_tags("fluid (axisymmetric mode, r = 0 reached)", ft, ["axis_fluid"], "facet")
-        self.sigma_tags = [s for s in T.SIGMA if has_facet(s)]
-        if self.terms["sigma"] and not self.sigma_tags:
+        if terms.sigma and not self.sigma_tags:
             raise MissingTagError("fluid: sigma coupling is on but the mesh has no facet tag "
                                   f"among {T.SIGMA}")
-        self.open_tags = [s for s in ("open_cranial", "open_caudal") if has_facet(s)]
-        for name in self.traction_functions:
+        for name in terms.traction:
             if name not in self.open_tags:
                 raise MissingTagError(f"fluid: a traction is prescribed on {name!r} but the mesh "
                                       "has no such facet tag (open ends: open_cranial, open_caudal)")
-
-        # ------------------------------------------------------- spaces
-        P2 = compat.element(mesh, "Lagrange", 2, (gdim,))
-        P1 = compat.element(mesh, "Lagrange", 1)
-        self.W = W = compat.function_space(mesh, compat.mixed_element([P2, P1]))
-        self.V_aux, self._map_u = compat.collapse(W.sub(0))
-        self.Q_aux, self._map_p = compat.collapse(W.sub(1))
-        self._map_u = np.asarray(self._map_u, dtype=np.int32)
-        self._map_p = np.asarray(self._map_p, dtype=np.int32)
-        self.solution = dolfinx.fem.Function(W, name="fluid")
-        # previous step (u_n, p_n); its PETSc Vec is :attr:`x_n`
-        self.previous = dolfinx.fem.Function(W, name="fluid_previous")
-        self._n_owned = W.dofmap.index_map.size_local * W.dofmap.index_map_bs
-
-        # ---------------------------------------------------- Dirichlet dofs
-        def facets(name):
-            if ft is None:
-                return np.zeros(0, dtype=np.int32)
-            return ft.indices[ft.values == T.FACET[name]].astype(np.int32)
-
-        def vel_dofs(names, sub=None):
-            f = np.unique(np.concatenate([facets(n) for n in names] + [np.zeros(0, np.int32)]))
-            space = W.sub(0) if sub is None else W.sub(0).sub(sub)
-            return dolfinx.fem.locate_dofs_topological(space, fdim, f)
-
-        noslip_names = [n for n in NO_SLIP_TAGS if has_facet(n)]
-        if not self.terms["sigma"]:
-            noslip_names += self.sigma_tags
-        if not self.terms["dura"] and has_facet("dura"):
-            noslip_names.append("dura")
-        other = [vel_dofs(noslip_names)]
-        if c.axisymmetric and has_facet("axis_fluid"):
-            other.append(vel_dofs(["axis_fluid"], sub=0))
-        if self.terms["open_parallel_flow"] and self.open_tags:
-            for k in range(gdim):
-                if k != self.axial:
-                    other.append(vel_dofs(self.open_tags, sub=k))
-        if self.terms["pin_pressure"]:
-            other.append(self._pin_dof())
-        other = np.unique(np.concatenate(other)).astype(np.int32)
-        dura_dofs = np.zeros(0, dtype=np.int32)
-        if self.terms["dura"]:
-            dura_dofs = np.setdiff1d(vel_dofs(["dura"]), other).astype(np.int32)
-        self._other_dofs, self._dura_dofs = other, dura_dofs
-        self._all_dofs = np.union1d(other, dura_dofs).astype(np.int32)
-        zero = dolfinx.fem.Function(W)
-        self._bc_other = dolfinx.fem.dirichletbc(zero, other)
-        self._bc_all = dolfinx.fem.dirichletbc(zero, self._all_dofs)
-        own = lambda d: d[d < self._n_owned]  # noqa: E731
-        self._rows_other, self._rows_dura, self._rows_all = own(other), own(dura_dofs), own(self._all_dofs)
-
-        # ------------------------------------------------- nullspace check
-        if not (self.open_tags or self.terms["sigma"] or self.terms["pin_pressure"]):
+        if not (self.open_tags or terms.sigma or terms.pin_pressure):
             raise ValueError(
                 "fluid: the pressure is only determined up to a constant (every boundary carries "
                 "velocity data: no open end, no Sigma coupling); add an open boundary or set "
                 "terms['pin_pressure'] = True")
 
-        # ------------------------------------------------------- the forms
+    def _spaces(self):
+        """Taylor-Hood W = P2 vector x P1, its collapsed sub-spaces (the aux
+        spaces of the coupling data) and the current / previous states."""
+        mesh = self.mesh
+        P2 = compat.element(mesh, "Lagrange", 2, (self.gdim,))
+        P1 = compat.element(mesh, "Lagrange", 1)
+        self.W = W = compat.function_space(mesh, compat.mixed_element([P2, P1]))
+        self.V_aux, map_u = compat.collapse(W.sub(0))
+        self.Q_aux, map_p = compat.collapse(W.sub(1))
+        self._map_u = np.asarray(map_u, dtype=np.int32)   # V_aux dof -> W dof
+        self._map_p = np.asarray(map_p, dtype=np.int32)   # Q_aux dof -> W dof
+        self.solution = dolfinx.fem.Function(W, name="fluid")
+        # previous step (u_n, p_n); its PETSc Vec is :attr:`x_n`
+        self.previous = dolfinx.fem.Function(W, name="fluid_previous")
+        self._n_owned = W.dofmap.index_map.size_local * W.dofmap.index_map_bs
+
+    def _boundary_conditions(self):
+        """Dirichlet dofs: ``_other_dofs`` (zero data) and ``_dura_dofs``
+        (u = u^d); the conditions ``_bc_other`` (K) and ``_bc_all`` (A), and
+        the owned rows of each set."""
+        terms = self.terms
+        # no slip  u = 0  on Gamma^r, Gamma^e, walls [seed (15)], and on Sigma /
+        # Gamma^d when the scene makes that neighbour rigid
+        no_slip = [n for n in NO_SLIP_TAGS if self._has_facet(n)]
+        if not terms.sigma:
+            no_slip += self.sigma_tags
+        if not terms.dura and self._has_facet("dura"):
+            no_slip.append("dura")
+        other = [self._velocity_dofs(no_slip)]
+        # symmetry axis  u_r = 0  on r = 0
+        if self.c.axisymmetric and self._has_facet("axis_fluid"):
+            other.append(self._velocity_dofs(["axis_fluid"], component=0))
+        # fully developed flow on the open ends: only the axial component is free
+        if terms.open_parallel_flow and self.open_tags:
+            other += [self._velocity_dofs(self.open_tags, component=k)
+                      for k in range(self.gdim) if k != terms.axial_direction]
+        if terms.pin_pressure:
+            other.append(self._pin_dof())
+        other = np.unique(np.concatenate(other)).astype(np.int32)
+        # shared velocity  u^f = u^d  on Gamma^d [seed (10a)]; no slip wins at common dofs
+        dura = np.zeros(0, dtype=np.int32)
+        if terms.dura:
+            dura = np.setdiff1d(self._velocity_dofs(["dura"]), other).astype(np.int32)
+            if terms.sigma and self._shares_dofs(self._facets(self.sigma_tags), self._facets(["dura"])):
+                raise ValueError("fluid: Sigma and Gamma^d share velocity dofs; the dura reaction "
+                                 "would then also depend on the porous inputs, which the block "
+                                 "protocol (z = O x + offset) cannot express")
+        every = np.union1d(other, dura).astype(np.int32)
+        zero = dolfinx.fem.Function(self.W)
+        self._bc_other = dolfinx.fem.dirichletbc(zero, other)
+        self._bc_all = dolfinx.fem.dirichletbc(zero, every)
+        self._other_dofs, self._dura_dofs = other, dura
+        own = lambda d: d[d < self._n_owned]  # noqa: E731
+        self._rows_other, self._rows_dura, self._rows_all = own(other), own(dura), own(every)
+
+    def _forms(self):
+        """Assemble A (and M, the rhs operator of the inertia); return the
+        bilinear form a of A (the dura coupling reassembles it as K)."""
+        c, r, n, dx, ds = self.c, self.c.r, self._n, self._dx, self._ds
         rho, mu = self.params["fluid_density"], self.params["fluid_viscosity"]
-        u, p = ufl.TrialFunctions(W)
-        v, q = ufl.TestFunctions(W)
-        self._v, self._q = v, q
-        r = c.r
-        dx = ufl.Measure("dx", domain=mesh, subdomain_data=ct)
-        ds = ufl.Measure("ds", domain=mesh, subdomain_data=ft)
-        dS = ufl.Measure("dS", domain=mesh, subdomain_data=ft)
-        self._dx, self._ds, self._dS = dx, ds, dS
+        u, p = ufl.TrialFunctions(self.W)
+        v, q = ufl.TestFunctions(self.W)
         u3, v3 = c.vector(u), c.vector(v)
+        # Viscous stress  2 mu eps(u) : eps(v)  [seed (1a), (2), (B1)]
+        # Pressure and continuity  -p div v - q div u  [seed (1a), (1b)]: symmetric rows
         a = (2.0 * mu * ufl.inner(c.sym_grad(u), c.sym_grad(v)) * r * dx
              - p * c.div(v) * r * dx - q * c.div(u) * r * dx)
+        # Inertia, backward Euler  rho/dt u . v  [seed (1a)]; rho/dt u_n . v is in b
         m_form = (rho / self.dt) * ufl.inner(u3, v3) * r * dx
         if rho != 0.0:
             a = a + m_form
-        if self.terms["trabecular_resistance"]:
-            kl, kt = PAR.trabecular_permeabilities(self.params["trabecula_radius"],
-                                                   self.params["trabecular_volume_fraction"])
-            self.kappa_l, self.kappa_t = kl, kt
-            self.n_c = self._trabecular_direction()
-            Rt = mu * ((1.0 / kl) * c.normal_projector(self.n_c)
-                       + (1.0 / kt) * c.tangent_projector(self.n_c))
-            cranial = tuple(v for reg in self.trabecular_regions for v in self._present_cells(reg))
-            a = a + ufl.inner(ufl.dot(Rt, u3), v3) * r * dx(cranial)
-        n = ufl.FacetNormal(mesh)
-        self._n = n
-        if self.terms["sigma"]:
-            sig = tuple(T.FACET[s] for s in self.sigma_tags)
-            k_bjs = (self.params["slip_rate_coefficient"] * mu
-                     / math.sqrt(self.params["permeability"]))
-            Pt = c.tangent_projector(n)
-            a = a + k_bjs * ufl.inner(ufl.dot(Pt, u3), v3) * r * ds(sig)
-
+        # Brinkman (trabecular) resistance  mu K^-1 u . v  [seed (3), (4)]
+        if self.terms.trabecular_resistance:
+            a = a + ufl.inner(ufl.dot(self._trabecular_resistance(), u3), v3) * r * dx(
+                self._trabecular_cells())
+        # Beavers-Joseph-Saffman slip  (gamma mu / sqrt(kappa)) P_tau u . v  on Sigma  [seed (11d)]
+        if self.terms.sigma:
+            a = a + (self._bjs_coefficient() * ufl.inner(ufl.dot(c.tangent_projector(n), u3), v3)
+                     * r * ds(self._sigma_ids()))
         self.A = assemble_matrix(a, [self._bc_all])
         self.M = None
         if rho != 0.0:
             self.M = assemble_matrix(m_form)  # rhs operator rho/dt (u_n, v): full columns
             zero_rows(self.M, self._rows_other)  # Gamma^d rows stay: b_full needs them
+        return a
 
-        # ----------------------------------------------- rhs vectors b(t)
+    def _trabecular_resistance(self):
+        """mu [n^c n^c / kappa^l + (I - n^c n^c) / kappa^t] [Pa s/m^2] (sets
+        ``kappa_l``, ``kappa_t`` [m^2] and the DG0 field ``n_c``)."""
+        mu = self.params["fluid_viscosity"]
+        self.kappa_l, self.kappa_t = PAR.trabecular_permeabilities(
+            self.params["trabecula_radius"], self.params["trabecular_volume_fraction"])
+        self.n_c = self._trabecular_direction()
+        return mu * ((1.0 / self.kappa_l) * self.c.normal_projector(self.n_c)
+                     + (1.0 / self.kappa_t) * self.c.tangent_projector(self.n_c))
+
+    def _bjs_coefficient(self) -> float:
+        """gamma mu / sqrt(kappa) [Pa s/m], the BJS slip coefficient [seed (11d)]."""
+        return (self.params["slip_rate_coefficient"] * self.params["fluid_viscosity"]
+                / math.sqrt(self.params["permeability"]))
+
+    def _rhs_vectors(self):
+        """The time-independent vectors of b(t) (combined in :meth:`rhs`)."""
+        r, n, dx, ds = self.c.r, self._n, self._dx, self._ds
+        v, q = ufl.TestFunctions(self.W)
+        # Prescribed normal traction  f(t) <n, v>_open  (natural condition of (B1))
         self._traction_vecs = {}
         for name in self.open_tags:
-            if name in self.traction_functions:
+            if name in self.terms.traction:
                 vec = assemble_vector(ufl.inner(n, v) * r * ds(T.FACET[name]))
                 self._zero(vec, self._rows_other)
                 self._traction_vecs[name] = vec
+        # Injection source  -(q, s^injt),  s^injt = Q^injt(t) / V^injt  [seed (1b), (16), (19)]
         self._injection_vec = None
-        if self.terms["injection"]:
+        if self.terms.injection:
             inj = self._present_cells("injection")
-            self.injection_volume = self._volume(dx(inj))
-            vec = assemble_vector(-(1.0 / self.injection_volume) * q * r * dx(inj))
+            vec = assemble_vector(-(1.0 / self._volume(dx(inj))) * q * r * dx(inj))
             self._zero(vec, self._rows_all)
             self._injection_vec = vec
+        # Manufactured forcing  (f, v) + <g, v>_tag  (verification only)
         self._verification_vec = None
-        if verification is not None:
-            f_body, g_tr = verification
+        if self.terms.verification_forcing is not None:
+            f_body, g_tr = self.terms.verification_forcing
             L = ufl.inner(f_body, v) * r * dx
             for name, g in (g_tr or {}).items():
                 L = L + ufl.inner(g, v) * r * ds(T.FACET[name])
@@ -321,111 +387,160 @@ class FluidSolver(Subsolver):
             self._zero(vec, self._rows_other)
             self._verification_vec = vec
 
-        # ------------------------------------------------ coupling blocks
-        if self.terms["sigma"]:
-            sig = tuple(T.FACET[s] for s in self.sigma_tags)
-            sig_facets = np.unique(np.concatenate([facets(s) for s in self.sigma_tags]))
-            pp = ufl.TrialFunction(self.Q_aux)
-            B_pp = assemble_matrix(pp * ufl.inner(n, v) * r * ds(sig))
-            zero_rows(B_pp, self._rows_all)
-            qdofs = dolfinx.fem.locate_dofs_topological(self.Q_aux, fdim, sig_facets)
-            self.inputs["porous_pressure"] = CouplingInput(
-                "porous_pressure", self.Q_aux, self._owned(self.Q_aux, qdofs), B_pp,
-                "Pa (deviation from p_0)")
-            w = ufl.TrialFunction(self.V_aux)
-            B_vp = assemble_matrix(-k_bjs * ufl.inner(ufl.dot(c.tangent_projector(n), c.vector(w)), v3)
-                                   * r * ds(sig))
-            zero_rows(B_vp, self._rows_all)
-            vdofs = _unroll(dolfinx.fem.locate_dofs_topological(self.V_aux, fdim, sig_facets), gdim)
-            self.inputs["porous_velocity"] = CouplingInput(
-                "porous_velocity", self.V_aux, self._owned(self.V_aux, vdofs), B_vp, "m/s")
-            P_sig = self._extraction(vdofs)
-            O_u = P_sig.transpose()
-            self.outputs["fluid_velocity"] = CouplingOutput(
-                "fluid_velocity", self.V_aux, self._owned(self.V_aux, vdofs), O_u, "m/s")
-            if self.terms["dura"] and self._shares_dofs(sig_facets, facets("dura")):
-                raise ValueError("fluid: Sigma and Gamma^d share velocity dofs; the dura reaction "
-                                 "would then also depend on the porous inputs, which the block "
-                                 "protocol (z = O x + offset) cannot express")
-
-        self.K = None
+    def _coupling_blocks(self, a):
+        """The inputs (B blocks) and outputs (O rows) of the couplings that are on."""
+        self.K = None   # the rows without the Gamma^d condition (dura coupling only)
         self._b_full = None
-        if self.terms["dura"]:
-            # K: the fluid rows without the Gamma^d condition (other conditions kept)
-            self.K = assemble_matrix(a, [self._bc_other])
-            inv = np.full(self._n_owned + W.dofmap.index_map.num_ghosts, -1, dtype=np.int64)
-            mapped = self._map_u >= 0   # -1: ghosts no local cell uses (compat.collapse)
-            inv[self._map_u[mapped]] = np.flatnonzero(mapped)
-            aux = inv[dura_dofs]
-            P = self._extraction(aux)                    # W <- V_aux, 1 at (Gamma^d dof, aux dof)
-            B_d = self.K.matMult(P)
-            zero_rows(B_d, self._rows_all)
-            B_d.axpy(-1.0, P, structure=PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)
-            aux_owned = self._owned(self.V_aux, aux)
-            self.inputs["dura_velocity"] = CouplingInput("dura_velocity", self.V_aux, aux_owned,
-                                                         B_d, "m/s")
-            E = P.transpose()
-            O_d = E.matMult(self.K)
-            self._E_dura = E
-            self.outputs["dura_reaction"] = CouplingOutput(
-                "dura_reaction", self.V_aux, aux_owned, O_d,
-                "N per radian" if c.axisymmetric else ("N" if gdim == 3 else "N/m"),
-                offset=self._dura_offset)
+        if self.terms.sigma:
+            self._sigma_blocks()
+        if self.terms.dura:
+            self._dura_blocks(a)
+        if self.terms.absorption:
+            self._absorption_blocks()
 
-        self._absorption_O = None
-        if self.terms["absorption"]:
-            absp = self._present_cells("absorption")
-            self.absorption_volume = self._volume(dx(absp))
-            shape = assemble_vector(q * r * dx(absp))
-            B_a = shape.copy()
-            B_a.scale(-1.0 / self.absorption_volume)    # + (Q/V)(q, chi) moved left: sign of s
-            self._zero(B_a, self._rows_all)
-            self.inputs["absorption_rate"] = CouplingInput("absorption_rate", None,
-                                                           np.zeros(0, np.int32), B_a, "m^3/s")
-            O_a = shape.copy()
-            O_a.scale(self.c.revolution / self.absorption_volume)   # mean over the region
-            self._absorption_O = O_a
-            p0 = self.params["rest_pressure"]
-            self.outputs["absorption_pressure"] = CouplingOutput(
-                "absorption_pressure", None, np.zeros(0, np.int32), O_a, "Pa (absolute)",
-                offset=lambda: p0)
+    def _sigma_blocks(self):
+        """Inputs ``porous_pressure``, ``porous_velocity`` and output
+        ``fluid_velocity`` on Sigma."""
+        c, r, n, ds, sig = self.c, self.c.r, self._n, self._ds, self._sigma_ids()
+        v = ufl.TestFunctions(self.W)[0]
+        sig_facets = self._facets(self.sigma_tags)
+        # Normal stress  n.sigma^f.n = -p^p  ->  + <p^p n, v>_Sigma  [seed (11c)]
+        B_pp = assemble_matrix(ufl.TrialFunction(self.Q_aux) * ufl.inner(n, v) * r * ds(sig))
+        zero_rows(B_pp, self._rows_all)
+        qdofs = dolfinx.fem.locate_dofs_topological(self.Q_aux, self.fdim, sig_facets)
+        self.inputs["porous_pressure"] = CouplingInput(
+            "porous_pressure", self.Q_aux, self._owned(self.Q_aux, qdofs), B_pp,
+            "Pa (deviation from p_0)")
+        # BJS, tissue side  -(gamma mu / sqrt(kappa)) <P_tau v^p, v>_Sigma  [seed (11d)]
+        w = c.vector(ufl.TrialFunction(self.V_aux))
+        B_vp = assemble_matrix(-self._bjs_coefficient()
+                               * ufl.inner(ufl.dot(c.tangent_projector(n), w), c.vector(v))
+                               * r * ds(sig))
+        zero_rows(B_vp, self._rows_all)
+        vdofs = _unroll(dolfinx.fem.locate_dofs_topological(self.V_aux, self.fdim, sig_facets),
+                        self.gdim)
+        owned = self._owned(self.V_aux, vdofs)
+        self.inputs["porous_velocity"] = CouplingInput("porous_velocity", self.V_aux, owned,
+                                                       B_vp, "m/s")
+        # the velocity trace u^f on Sigma (the tissue's flux condition [seed (11a)])
+        self.outputs["fluid_velocity"] = CouplingOutput(
+            "fluid_velocity", self.V_aux, owned, self._extraction(vdofs).transpose(), "m/s")
 
-        # --------------------------------------------- quantities of interest
+    def _dura_blocks(self, a):
+        """Input ``dura_velocity`` (u = u^d [seed (10a)]) and output
+        ``dura_reaction`` (+sigma^f n^f, the traction balance [seed (10b)])."""
+        # K: the fluid rows without the Gamma^d condition (other conditions kept)
+        self.K = assemble_matrix(a, [self._bc_other])
+        inv = np.full(self._n_owned + self.W.dofmap.index_map.num_ghosts, -1, dtype=np.int64)
+        mapped = self._map_u >= 0   # -1: ghosts no local cell uses (compat.collapse)
+        inv[self._map_u[mapped]] = np.flatnonzero(mapped)
+        aux = inv[self._dura_dofs]
+        P = self._extraction(aux)                    # W <- V_aux, 1 at (Gamma^d dof, aux dof)
+        B_d = self.K.matMult(P)                      # lifting K P u^d off the Gamma^d rows ...
+        zero_rows(B_d, self._rows_all)
+        B_d.axpy(-1.0, P, structure=PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)  # ... -I on them
+        aux_owned = self._owned(self.V_aux, aux)
+        self.inputs["dura_velocity"] = CouplingInput("dura_velocity", self.V_aux, aux_owned,
+                                                     B_d, "m/s")
+        self._E_dura = E = P.transpose()
+        units = "N per radian" if self.c.axisymmetric else ("N" if self.gdim == 3 else "N/m")
+        self.outputs["dura_reaction"] = CouplingOutput(
+            "dura_reaction", self.V_aux, aux_owned, E.matMult(self.K), units,
+            offset=self._dura_offset)
+
+    def _absorption_blocks(self):
+        """Input ``absorption_rate`` Q^absp and output ``absorption_pressure``."""
+        absp = self._present_cells("absorption")
+        # Absorption sink  +(Q^absp / V^absp)(q, chi_absp), moved to the left side
+        # [seed (1b), (18), (19)]: the sign of s
+        B_a = self._pressure_moment(absp)
+        B_a.scale(-1.0 / self._volume(self._dx(absp)))
+        self._zero(B_a, self._rows_all)
+        self.inputs["absorption_rate"] = CouplingInput("absorption_rate", None,
+                                                       np.zeros(0, np.int32), B_a, "m^3/s")
+        # the mean absolute pressure over Omega^{f,absp} (drives the valve [seed (17)])
+        p0 = self.params["rest_pressure"]
+        self.outputs["absorption_pressure"] = CouplingOutput(
+            "absorption_pressure", None, np.zeros(0, np.int32), self._mean_pressure(absp),
+            "Pa (absolute)", offset=lambda: p0)
+
+    def _quantity_vectors(self):
+        """``_qoi_vectors``: name -> (vector m, offset o), quantity = m . x + o:
+        flow rate and mean pressure per cross-section present, the mean
+        pressure over Omega^{f,absp}; and ``fluid_volume`` [m^3]."""
+        c, r, dS, ds = self.c, self.c.r, self._dS, self._ds
+        v, q = ufl.TestFunctions(self.W)
+        p0 = self.params["rest_pressure"]
+        e = ufl.as_vector([1.0 if k == self.terms.axial_direction else 0.0 for k in range(self.gdim)])
         self._qoi_vectors = {}
-        e = ufl.as_vector([1.0 if k == self.axial else 0.0 for k in range(gdim)])
-        rev = c.revolution
         for name in CROSS_SECTIONS:
-            if not has_facet(name):
+            if not self._has_facet(name):
                 continue
             tag = T.FACET[name]
-            one = dolfinx.fem.Constant(mesh, PETSc.ScalarType(1.0))
+            one = dolfinx.fem.Constant(self.mesh, PETSc.ScalarType(1.0))
             area = self.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(
                 one * r * dS(tag) + one * r * ds(tag))), op=MPI.SUM)
             # u continuous: v('+') evaluates the same trace from either side
-            flux = assemble_vector(rev * ufl.inner(v('+'), e) * r * dS(tag) + rev * ufl.inner(v, e) * r * ds(tag))
+            flux = assemble_vector(c.revolution * ufl.inner(v('+'), e) * r * dS(tag)
+                                   + c.revolution * ufl.inner(v, e) * r * ds(tag))
             pm = assemble_vector((1.0 / area) * (q('+') * r * dS(tag) + q * r * ds(tag)))
             self._qoi_vectors[f"flow_rate_{name}"] = (flux, 0.0)
-            self._qoi_vectors[f"mean_pressure_{name}"] = (pm, self.params["rest_pressure"])
-        absorption_mean = self._absorption_O
-        if absorption_mean is None and has_cell("absorption"):
+            self._qoi_vectors[f"mean_pressure_{name}"] = (pm, p0)
+        if self._has_cell("absorption"):
             # without the valve too: its threshold is measured in the physiological run
-            absp = self._present_cells("absorption")
-            absorption_mean = assemble_vector(q * r * dx(absp))
-            absorption_mean.scale(self.c.revolution / self._volume(dx(absp)))
-        if absorption_mean is not None:
-            self._qoi_vectors["mean_pressure_absorption"] = (absorption_mean,
-                                                             self.params["rest_pressure"])
-        self.fluid_volume = self._volume(dx)
+            self._qoi_vectors["mean_pressure_absorption"] = (
+                self._mean_pressure(self._present_cells("absorption")), p0)
+        self.fluid_volume = self._volume(self._dx)
 
     # ================================================================ helpers
+    def _has_cell(self, name) -> bool:
+        return self.cell_tags is not None and tag_present(self.cell_tags, T.CELL[name])
+
+    def _has_facet(self, name) -> bool:
+        return self.facet_tags is not None and tag_present(self.facet_tags, T.FACET[name])
+
+    def _cranial_present(self) -> bool:
+        return any(self._has_cell(n) for n in T.REGIONS["cranial_sas"])
+
     def _present_cells(self, region):
-        vals = tuple(v for v in T.cell_values(region) if tag_present(self.cell_tags, v))
-        return vals
+        """The cell tag values of ``region`` that the mesh carries."""
+        return tuple(v for v in T.cell_values(region) if tag_present(self.cell_tags, v))
+
+    def _trabecular_cells(self):
+        return tuple(v for reg in self.terms.trabecular_regions for v in self._present_cells(reg))
+
+    def _sigma_ids(self):
+        return tuple(T.FACET[s] for s in self.sigma_tags)
+
+    def _facets(self, names):
+        """Sorted local facets carrying any of the tags ``names``."""
+        ft = self.facet_tags
+        if ft is None:
+            return np.zeros(0, dtype=np.int32)
+        return np.unique(np.concatenate([ft.indices[ft.values == T.FACET[n]].astype(np.int32)
+                                         for n in names] + [np.zeros(0, np.int32)]))
+
+    def _velocity_dofs(self, names, component=None):
+        """W dofs of the velocity (or of one component) on the facets ``names``."""
+        space = self.W.sub(0) if component is None else self.W.sub(0).sub(component)
+        return dolfinx.fem.locate_dofs_topological(space, self.fdim, self._facets(names))
 
     def _volume(self, measure):
+        """Physical volume [m^3] of ``measure`` (2*pi r weighted in axisymmetric mode)."""
         one = dolfinx.fem.Constant(self.mesh, PETSc.ScalarType(1.0))
         loc = dolfinx.fem.assemble_scalar(dolfinx.fem.form(one * self.c.r * measure))
         return self.c.revolution * self.comm.allreduce(loc, op=MPI.SUM)
+
+    def _pressure_moment(self, cells):
+        """The vector (q, chi_cells) (weighted), a row acting on the pressure."""
+        q = ufl.TestFunctions(self.W)[1]
+        return assemble_vector(q * self.c.r * self._dx(cells))
+
+    def _mean_pressure(self, cells):
+        """m with m . x = the mean pressure deviation over ``cells`` [Pa]."""
+        m = self._pressure_moment(cells)
+        m.scale(self.c.revolution / self._volume(self._dx(cells)))
+        return m
 
     def _zero(self, vec, rows):
         arr = vec.getArray()
@@ -438,16 +553,6 @@ class FluidSolver(Subsolver):
         n = space.dofmap.index_map.size_local * space.dofmap.index_map_bs
         return np.unique(dofs[dofs < n]).astype(np.int32)
 
-    def _global_W(self, local):
-        im = self.W.dofmap.index_map
-        return np.asarray(im.local_to_global(np.asarray(local, dtype=np.int32)), dtype=np.int64)
-
-    def _global_aux(self, space, local_unrolled):
-        im, bs = space.dofmap.index_map, space.dofmap.index_map_bs
-        local_unrolled = np.asarray(local_unrolled, dtype=np.int64)
-        blocks = np.asarray(im.local_to_global((local_unrolled // bs).astype(np.int32)), dtype=np.int64)
-        return blocks * bs + local_unrolled % bs
-
     def _extraction(self, aux_dofs):
         """0/1 AIJ matrix W <- V_aux: P[W dof of aux dof i, i] = 1 on owned W rows."""
         aux_dofs = np.unique(np.asarray(aux_dofs, dtype=np.int64))
@@ -459,19 +564,18 @@ class FluidSolver(Subsolver):
         P = PETSc.Mat().createAIJ(((self._n_owned, PETSc.DETERMINE), (nV, PETSc.DETERMINE)),
                                   nnz=(1, 1), comm=self.comm)
         P.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
-        rows = self._global_W(wdofs)
-        cols = self._global_aux(self.V_aux, aux_dofs)
+        rows = _global_dofs(self.W, wdofs)
+        cols = _global_dofs(self.V_aux, aux_dofs)
         for i, j in zip(rows, cols):
             P.setValue(int(i), int(j), 1.0)
         P.assemble()
         return P
 
     def _shares_dofs(self, facets_a, facets_b):
-        fdim = self.mesh.topology.dim - 1
         if self.comm.allreduce(len(facets_a) * len(facets_b), op=MPI.SUM) == 0:
             return False
-        da = dolfinx.fem.locate_dofs_topological(self.V_aux, fdim, facets_a)
-        db = dolfinx.fem.locate_dofs_topological(self.V_aux, fdim, facets_b)
+        da = dolfinx.fem.locate_dofs_topological(self.V_aux, self.fdim, facets_a)
+        db = dolfinx.fem.locate_dofs_topological(self.V_aux, self.fdim, facets_b)
         return self.comm.allreduce(int(np.intersect1d(da, db).size > 0), op=MPI.MAX) > 0
 
     def _pin_dof(self):
@@ -488,51 +592,47 @@ class FluidSolver(Subsolver):
             return np.array([self._map_p[key[0]]], dtype=np.int32)
         return np.zeros(0, dtype=np.int32)
 
+    def _wall_normals(self):
+        """(cells, centroids, outward unit normals) of this process's Gamma^r
+        (rigid_wall) facets."""
+        mesh, ft, gdim = self.mesh, self.facet_tags, self.gdim
+        tdim = mesh.topology.dim
+        wall = ft.indices[ft.values == T.FACET["rigid_wall"]].astype(np.int32)
+        if not wall.size:
+            return np.zeros(0, dtype=np.int32), np.zeros((0, gdim)), np.zeros((0, gdim))
+        pts = mesh.geometry.x[:, :gdim][_vertex_nodes(mesh)[_entity_vertices(mesh, self.fdim, wall)]]
+        cen = pts.mean(axis=1)
+        if gdim == 2:
+            t = pts[:, 1] - pts[:, 0]
+            nrm = np.column_stack([t[:, 1], -t[:, 0]])
+        else:
+            nrm = np.cross(pts[:, 1] - pts[:, 0], pts[:, 2] - pts[:, 0])
+        nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+        f2c = mesh.topology.connectivity(self.fdim, tdim)
+        cells = np.array([f2c.links(f)[0] for f in wall], dtype=np.int32)
+        cmid = dolfinx.mesh.compute_midpoints(mesh, tdim, cells)[:, :gdim]
+        nrm[np.einsum("ij,ij->i", nrm, cen - cmid) < 0] *= -1.0   # outward
+        return cells, cen, nrm
+
     def _trabecular_direction(self):
-        """DG0 field n^c (seed Appendix A-FEM-AT): cells with a Gamma^r facet take
+        """DG0 field n^c [seed Appendix B.5]: cells with a Gamma^r facet take
         its outward unit normal (mean of several, renormalised); other cells the
         normal of the Gamma^r facet with the nearest centroid (cKDTree over all
         processes' Gamma^r facets)."""
-        mesh, ft = self.mesh, self.facet_tags
+        mesh, gdim = self.mesh, self.gdim
         tdim = mesh.topology.dim
-        fdim = tdim - 1
-        gdim = self.gdim
-        X = mesh.geometry.x[:, :gdim]
-        wall = ft.indices[ft.values == T.FACET["rigid_wall"]].astype(np.int32)
-        f2c = mesh.topology.connectivity(fdim, tdim)
-        if wall.size:
-            g = _vertex_nodes(mesh)[_entity_vertices(mesh, fdim, wall)]
-            pts = X[g]
-            cen = pts.mean(axis=1)
-            if gdim == 2:
-                t = pts[:, 1] - pts[:, 0]
-                nrm = np.column_stack([t[:, 1], -t[:, 0]])
-            else:
-                nrm = np.cross(pts[:, 1] - pts[:, 0], pts[:, 2] - pts[:, 0])
-            nrm /= np.linalg.norm(nrm, axis=1)[:, None]
-            cells = np.array([f2c.links(f)[0] for f in wall], dtype=np.int32)
-            cmid = dolfinx.mesh.compute_midpoints(mesh, tdim, cells)[:, :gdim]
-            flip = np.einsum("ij,ij->i", nrm, cen - cmid) < 0
-            nrm[flip] *= -1.0
-        else:
-            cen = np.zeros((0, gdim))
-            nrm = np.zeros((0, gdim))
-            cells = np.zeros(0, dtype=np.int32)
-        all_cen = np.concatenate(self.comm.allgather(cen))
+        cells, cen, nrm = self._wall_normals()
         all_nrm = np.concatenate(self.comm.allgather(nrm))
-        tree = cKDTree(all_cen)
-
+        tree = cKDTree(np.concatenate(self.comm.allgather(cen)))
         Vc = compat.function_space(mesh, ("DG", 0, (gdim,)))
         nc = dolfinx.fem.Function(Vc, name="trabecular_direction")
-        n_owned_cells = mesh.topology.index_map(tdim).size_local
         region = np.concatenate([self.cell_tags.indices[self.cell_tags.values == val]
-                                 for reg in self.trabecular_regions
+                                 for reg in self.terms.trabecular_regions
                                  for val in T.cell_values(reg)]).astype(np.int32)
-        region = region[region < n_owned_cells]
+        region = region[region < mesh.topology.index_map(tdim).size_local]
         direction = np.zeros((region.size, gdim))
         if region.size:
-            mid = dolfinx.mesh.compute_midpoints(mesh, tdim, region)[:, :gdim]
-            _, nearest = tree.query(mid)
+            _, nearest = tree.query(dolfinx.mesh.compute_midpoints(mesh, tdim, region)[:, :gdim])
             direction = all_nrm[nearest]
             # cells touching Gamma^r: their own facet normal(s)
             pos = {cell: k for k, cell in enumerate(region)}
@@ -544,9 +644,8 @@ class FluidSolver(Subsolver):
                 s = np.sum(lst, axis=0)
                 direction[pos[cell]] = s / np.linalg.norm(s)
         dofs = np.array([Vc.dofmap.cell_dofs(cc)[0] for cc in region], dtype=np.int64)
-        bs = Vc.dofmap.bs
         for k in range(gdim):
-            nc.x.array[dofs * bs + k] = direction[:, k]
+            nc.x.array[dofs * Vc.dofmap.bs + k] = direction[:, k]
         nc.x.scatter_forward()
         return nc
 
@@ -559,9 +658,9 @@ class FluidSolver(Subsolver):
         if self.M is not None:
             self.M.mult(self.x_n, b)
         for name, vec in self._traction_vecs.items():
-            b.axpy(float(self.traction_functions[name](t)), vec)
+            b.axpy(float(self.terms.traction[name](t)), vec)
         if self._injection_vec is not None:
-            b.axpy(self.injection_rate(t), self._injection_vec)
+            b.axpy(self.terms.injection_rate(t), self._injection_vec)
         if self._verification_vec is not None:
             b.axpy(1.0, self._verification_vec)
         if self.K is not None:
@@ -602,7 +701,6 @@ class FluidSolver(Subsolver):
         self.previous.x.array[mp[owned]] = g.x.array[owned]
         self.previous.x.scatter_forward()
 
-    # ------------------------------------------------------ quantities
     def quantities(self) -> dict:
         """Flow rate [m^3/s, +caudocranial] and mean absolute pressure [Pa] per
         cross-section present, mean absolute pressure over Omega^{f,absp},
@@ -612,12 +710,10 @@ class FluidSolver(Subsolver):
         out["fluid_volume"] = self.fluid_volume
         return out
 
-    # ------------------------------------------------------ checkpoints
     def checkpoint_functions(self) -> dict:
         """The previous-step state (u_n, p_n) (format and loading: base)."""
         return {"previous": self.previous}
 
-    # ------------------------------------------------ Robin transmission
     def robin_rows(self, alpha_sigma: float | None = None,
                    alpha_dura: float | None = None) -> "FluidRobinRows":
         """This fluid's rows under Robin transmission on Sigma (weight
@@ -672,34 +768,50 @@ class FluidRobinRows(Subsolver):
         self.solution, self.previous = f.solution, f.previous
         self.outputs = f.outputs
         self.inputs = dict(f.inputs)
-        c, n, r, ds = f.c, f._n, f.c.r, f._ds
-        u3, v3 = c.vector(ufl.TrialFunctions(f.W)[0]), c.vector(ufl.TestFunctions(f.W)[0])
-        n3 = c.vector(n)
-        start = f.A.getOwnershipRange()[0]
-        new = PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN
-        A = (f.K if alpha_dura is not None else f.A).copy()
+        self.A = (f.K if alpha_dura is not None else f.A).copy()
         if alpha_sigma is not None:
-            sig = tuple(T.FACET[s] for s in f.sigma_tags)
-            N = assemble_matrix(alpha_sigma * ufl.dot(u3, n3) * ufl.dot(v3, n3) * r * ds(sig))
-            N.zeroRowsColumns((f._rows_all + start).astype(np.int32), diag=0.0)
-            A.axpy(1.0, N, structure=new)
-            B = N.matMult(f.outputs["fluid_velocity"].O.copy().transpose())  # P_Sigma: W <- V_aux
-            B.scale(-1.0)
-            self.inputs["robin_sigma_velocity"] = CouplingInput(
-                "robin_sigma_velocity", f.V_aux, f.outputs["fluid_velocity"].dofs, B, "m/s")
+            self._robin_sigma(alpha_sigma)
         if alpha_dura is not None:
-            P_d = f._E_dura.copy().transpose()   # W <- V_aux at the Gamma^d dofs
-            M = assemble_matrix(alpha_dura * ufl.inner(u3, v3) * r * ds(T.FACET["dura"]))
-            M.zeroRowsColumns((f._rows_other + start).astype(np.int32), diag=0.0)
-            A.axpy(1.0, M, structure=new)
-            B_u = M.matMult(P_d)
-            B_u.scale(-1.0)
-            dofs = f.inputs["dura_velocity"].dofs
-            self.inputs["dura_velocity"] = CouplingInput("dura_velocity", f.V_aux, dofs, B_u, "m/s")
-            P_d.scale(-1.0)
-            self.inputs["robin_dura_reaction"] = CouplingInput(
-                "robin_dura_reaction", f.V_aux, dofs, P_d, f.outputs["dura_reaction"].units)
-        self.A = A
+            self._robin_dura(alpha_dura)
+
+    def _add_boundary_form(self, integrand, measure, excluded):
+        """Assemble ``integrand(u, v) r measure``, zero the rows and columns
+        ``excluded`` (other Dirichlet dofs), add it to A and return it."""
+        f = self.fluid
+        u3, v3 = f.c.vector(ufl.TrialFunctions(f.W)[0]), f.c.vector(ufl.TestFunctions(f.W)[0])
+        N = assemble_matrix(integrand(u3, v3) * f.c.r * measure)
+        start = f.A.getOwnershipRange()[0]
+        N.zeroRowsColumns((excluded + start).astype(np.int32), diag=0.0)
+        self.A.axpy(1.0, N, structure=PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)
+        return N
+
+    def _robin_sigma(self, alpha):
+        """Normal Robin rows on Sigma  a (u.n)(v.n)  and the input
+        ``robin_sigma_velocity``."""
+        f = self.fluid
+        n3 = f.c.vector(f._n)
+        sig = tuple(T.FACET[s] for s in f.sigma_tags)
+        N = self._add_boundary_form(lambda u3, v3: alpha * ufl.dot(u3, n3) * ufl.dot(v3, n3),
+                                f._ds(sig), f._rows_all)
+        B = N.matMult(f.outputs["fluid_velocity"].O.copy().transpose())  # P_Sigma: W <- V_aux
+        B.scale(-1.0)
+        self.inputs["robin_sigma_velocity"] = CouplingInput(
+            "robin_sigma_velocity", f.V_aux, f.outputs["fluid_velocity"].dofs, B, "m/s")
+
+    def _robin_dura(self, alpha):
+        """Robin rows on Gamma^d  a u . v  and the inputs ``dura_velocity``,
+        ``robin_dura_reaction``."""
+        f = self.fluid
+        P_d = f._E_dura.copy().transpose()   # W <- V_aux at the Gamma^d dofs
+        M = self._add_boundary_form(lambda u3, v3: alpha * ufl.inner(u3, v3),
+                                f._ds(T.FACET["dura"]), f._rows_other)
+        B_u = M.matMult(P_d)
+        B_u.scale(-1.0)
+        dofs = f.inputs["dura_velocity"].dofs
+        self.inputs["dura_velocity"] = CouplingInput("dura_velocity", f.V_aux, dofs, B_u, "m/s")
+        P_d.scale(-1.0)
+        self.inputs["robin_dura_reaction"] = CouplingInput(
+            "robin_dura_reaction", f.V_aux, dofs, P_d, f.outputs["dura_reaction"].units)
 
     def rhs(self, t: float):
         """The fluid's b(t); under Robin on Gamma^d its Gamma^d rows are the
@@ -725,6 +837,14 @@ class FluidRobinRows(Subsolver):
 def _unroll(block_dofs, bs):
     block_dofs = np.asarray(block_dofs, dtype=np.int64)
     return (block_dofs[:, None] * bs + np.arange(bs)[None, :]).ravel()
+
+
+def _global_dofs(space, local):
+    """Global indices of local unrolled dofs of ``space``."""
+    im, bs = space.dofmap.index_map, space.dofmap.index_map_bs
+    local = np.asarray(local, dtype=np.int64)
+    blocks = np.asarray(im.local_to_global((local // bs).astype(np.int32)), dtype=np.int64)
+    return blocks * bs + local % bs
 
 
 def _touches_axis(mesh) -> bool:

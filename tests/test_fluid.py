@@ -26,7 +26,7 @@ from foundation import compat
 from foundation import tags as T
 from partitioned.verification import fluid as V
 from subsolvers.base import MissingTagError
-from subsolvers.fluid import FluidSolver
+from subsolvers.fluid import FluidSolver, FluidTerms
 
 pytestmark = pytest.mark.fem  # builds meshes and assembles forms
 
@@ -219,7 +219,7 @@ def test_sources_and_absorption_output(coupled):
     c = s.c
     div = s.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(c.div(uh) * c.r * ufl.dx)),
                            op=MPI.SUM) * c.revolution
-    Qi = s.injection_rate(t)
+    Qi = s.terms.injection_rate(t)
     assert Qi > 0
     assert abs(div - (Qi - inputs["absorption_rate"])) < 1e-10 * Qi
     dxa = ufl.Measure("dx", domain=s.mesh, subdomain_data=s.cell_tags)(T.CELL["absorption"])
@@ -250,7 +250,7 @@ def test_reaction_equals_residual(coupled):
          + 2 * mu * ufl.inner(c.sym_grad(uh), c.sym_grad(v)) * c.r * dx
          - ph * c.div(v) * c.r * dx
          + ufl.inner(ufl.dot(R, c.vector(uh)), c.vector(v)) * c.r * dx(T.CELL["absorption"])
-         - s.traction_functions["open_cranial"](t) * ufl.inner(ufl.FacetNormal(s.mesh), v) * c.r
+         - s.terms.traction["open_cranial"](t) * ufl.inner(ufl.FacetNormal(s.mesh), v) * c.r
          * ds(T.FACET["open_cranial"]))
     from subsolvers.base import assemble_vector
     res = assemble_vector(F).getArray()
@@ -321,6 +321,44 @@ def test_pressure_nullspace_refused_unless_pinned():
     s.solve(0.1, {"dura_velocity": compat.petsc_vec(yd)})
     assert np.all(np.isfinite(s.solution.x.array))
     assert s._other_dofs.size > 0
+
+
+def test_unknown_term_is_named_with_the_known_ones():
+    """A misspelt or retired term (the old alias "brinkman") is refused by
+    name, and the message lists every known term."""
+    sub = V.rectangle(MPI.COMM_WORLD, [0, 0], [1, 1], [2, 2],
+                      {"x0": "wall", "x1": "wall", "y0": "wall", "y1": "open_cranial"})
+    with pytest.raises(ValueError, match=r"fluid: unknown terms \['brinkman'\]") as err:
+        FluidSolver(sub, "cartesian", {}, 0.1, terms={"brinkman": True})
+    for name in FluidTerms.known():
+        assert repr(name) in str(err.value), name
+    assert "trabecular_resistance" in FluidTerms.known() and "injection_rate" in FluidTerms.known()
+
+
+def test_terms_instance_and_mapping_build_the_same_solver():
+    """FluidTerms(...) and the mapping of the same names give the same
+    decided terms and bit-identical rows (same forms, same assembly: exact
+    equality, no tolerance)."""
+    sub = V.rectangle(MPI.COMM_WORLD, [0, 0], [1, 1], [3, 3],
+                      {"x0": "wall", "x1": "wall", "y0": "open_caudal", "y1": "open_cranial"})
+    drop = {"open_caudal": lambda t: -2.0 * t}
+    mapping = {"traction": drop, "open_parallel_flow": True}
+    a = FluidSolver(sub, "cartesian", {}, 0.1, terms=mapping)
+    b = FluidSolver(sub, "cartesian", {}, 0.1, terms=FluidTerms(**mapping))
+    assert a.terms == b.terms
+    assert a.terms.sigma is False and a.terms.dura is False   # decided from the tags: none here
+    assert a.A.norm() == b.A.norm() > 0
+    assert np.array_equal(a.rhs(0.5).getArray(), b.rhs(0.5).getArray())
+    assert np.max(np.abs(a.rhs(0.5).getArray())) > 0          # the traction reaches b
+
+
+def test_switches_default_to_the_mesh_tags(coupled):
+    """None switches are decided from the tags: the coupling box carries every
+    coupling tag and its builder sets none of the switches."""
+    s = coupled[0]
+    t = s.terms
+    assert (t.trabecular_resistance, t.injection, t.absorption, t.sigma, t.dura) == (True,) * 5
+    assert set(s.inputs) == {"porous_pressure", "porous_velocity", "dura_velocity", "absorption_rate"}
 
 
 # ------------------------------------------------------- checkpoints
