@@ -18,7 +18,7 @@ finite-element appendix restarting at (B1)):
     (11a) flux, (11c) n.sigma^f.n = -p^p, (11d) Beavers-Joseph-Saffman on Sigma
     (15) no slip on Gamma^r and Gamma^e
     (16) s^injt = Q^injt / V^injt      (18) s^absp = Q^absp / V^absp, a sink
-    (19) s = s^injt in Omega^{f,injt}, -s^absp in Omega^{f,absp} (sign: docs/model.md)
+    (19) s = s^injt in Omega^{f,injt}, -s^absp in Omega^{f,absp} (sign: docs/model.md §3)
     (B1) the weak form
 
 Unknowns x = (u^f, p^f) in the Taylor-Hood space P2 vector / P1; backward Euler
@@ -332,7 +332,8 @@ class FluidSolver(Subsolver):
         if self.terms.trabecular_resistance:
             a = a + ufl.inner(ufl.dot(self._trabecular_resistance(), u3), v3) * r * dx(
                 self._trabecular_cells())
-        # Beavers-Joseph-Saffman slip  (gamma mu / sqrt(kappa)) P_tau u . v  on Sigma  [seed (11d)]
+        # Beavers-Joseph-Saffman slip  (gamma mu / sqrt(kappa)) P_tau u . v  on Sigma  [seed (11d);
+        # the coupled weak form (B5) drops the coefficient, docs/model.md §3]
         if self.terms.sigma:
             a = a + (self._bjs_coefficient() * ufl.inner(ufl.dot(c.tangent_projector(n), u3), v3)
                      * r * ds(self._sigma_ids()))
@@ -452,7 +453,7 @@ class FluidSolver(Subsolver):
         """Input ``absorption_rate`` Q^absp and output ``absorption_pressure``."""
         absp = self._present_cells("absorption")
         # Absorption sink  +(Q^absp / V^absp)(q, chi_absp), moved to the left side
-        # [seed (1b), (18), (19)]: the sign of s
+        # [seed (1b), (18), (19)]; a sink, docs/model.md §3
         B_a = self._pressure_moment(absp)
         B_a.scale(-1.0 / self._volume(self._dx(absp)))
         self._zero(B_a, self._rows_all)
