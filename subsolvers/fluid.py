@@ -852,7 +852,8 @@ def _touches_axis(mesh) -> bool:
     """Whether the meridian mesh reaches r = 0 (then axis_fluid must be tagged)."""
     x0 = mesh.geometry.x[:, 0]
     loc = float(x0.min()) if x0.size else np.inf
-    return mesh.comm.allreduce(loc, op=MPI.MIN) < 1e-12 * max(1.0, float(np.abs(mesh.geometry.x).max(initial=1.0)))
+    scale = max(1.0, float(np.abs(mesh.geometry.x).max(initial=1.0)))
+    return mesh.comm.allreduce(loc, op=MPI.MIN) < 1e-12 * scale
 
 
 def _entity_vertices(mesh, dim, entities):
