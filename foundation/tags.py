@@ -75,6 +75,3 @@ def cell_values(region: str) -> tuple[int, ...]:
     names = REGIONS.get(region, (region,))
     return tuple(CELL[n] for n in names)
 
-
-def facet_value(name: str) -> int:
-    return FACET[name]

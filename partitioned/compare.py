@@ -19,6 +19,7 @@ from mpi4py import MPI
 
 from foundation import compat
 from partitioned.config import with_acceleration
+from partitioned.stepping import solve_steps
 from partitioned.timeloop import make_solver, steps_of
 
 
@@ -102,19 +103,17 @@ def run_method(cfg: dict, problem, initial: InitialState, steps: int | None = No
     hook_time = 0.0
     t0 = _time.perf_counter()
     try:
-        for k, t in enumerate(times):
-            report = solver.solve_step(k, t)
-            problem.accept_step(t)
-            rec.iterations.append(report.iterations)
-            for p, w in getattr(report, "wall_time", {}).items():
+        for res in solve_steps(solver, problem, times):
+            rec.iterations.append(res.iterations)
+            for p, w in res.participant_time.items():
                 rec.participant_time[p] = rec.participant_time.get(p, 0.0) + w
             if keep_solutions:
                 rec.solutions.append({n: compat.petsc_vec(s.solution).array_r.copy()
                                       for n, s in problem.subsolvers.items()})
-            rec.quantities.append(problem.quantities(t))
+            rec.quantities.append(res.quantities)
             if on_step is not None:  # its time is not the method's
                 h0 = _time.perf_counter()
-                on_step(k, t, solver)
+                on_step(res.step, res.time, solver)
                 hook_time += _time.perf_counter() - h0
     except Exception as exc:  # a failing variant is a result, not a crash
         rec.error = f"{type(exc).__name__}: {exc}"

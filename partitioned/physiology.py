@@ -252,7 +252,8 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
     from partitioned.problem_builder import build_mesh_of, build_problem
     from partitioned.outputs import QuantityRecorder
     from partitioned.physiology_report import analyse_injection, analyse_physiological, write_report
-    from partitioned.timeloop import _progress, make_solver, steps_of
+    from partitioned.stepping import solve_steps
+    from partitioned.timeloop import make_solver, progress_bar, steps_of
     comm = MPI.COMM_WORLD
     pro, tcfg = cfg["protocol"], cfg["time"]
     kind = pro["kind"]
@@ -299,7 +300,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
     series = SeriesWriter(outdir / "series.h5", comm,
                           flush_every=n_cycle * max(1, len(times) // (100 * n_cycle)))
     recorder = QuantityRecorder(outdir, comm)
-    bar = _progress(len(times), 0, progress and comm.rank == 0)
+    bar = progress_bar(len(times), 0, progress and comm.rank == 0)
     clock = {"solve": 0.0, "quantities": 0.0, "output": 0.0}
     iterations, changes, status = [], [], "completed"
     monitored = list(pro["monitored"])
@@ -312,21 +313,19 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
     # Python's own SIGINT handler (the MPI transport of Debian 13 replaces it; see timeloop.run)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        for k, t in enumerate(times):
-            c0 = _time.perf_counter()
-            report = solver.solve_step(k, t)
-            problem.accept_step(t)
+        for res in solve_steps(solver, problem, times):
+            k, t = res.step, res.time
             c1 = _time.perf_counter()
-            row = {"time": t, "step": k, "iterations": report.iterations,
-                   "blood_inflow": float(blood_inflow(t, period)), **problem.quantities(t)}
+            row = {"time": t, "step": k, "iterations": res.iterations,
+                   "blood_inflow": float(blood_inflow(t, period)), **res.quantities}
             if sections is not None:
                 row.update(sections.quantities())
             c2 = _time.perf_counter()
             series.append(row)
             recorder.record(row)
-            iterations.append(report.iterations)
-            clock["solve"] += c1 - c0
-            clock["quantities"] += c2 - c1
+            iterations.append(res.iterations)
+            clock["solve"] += res.solve_time
+            clock["quantities"] += res.quantities_time + c2 - c1
             clock["output"] += _time.perf_counter() - c2
             bar.update(1)
             if kind == "physiological" and (k + 1) % n_cycle == 0:
@@ -369,7 +368,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
                         < tcfg["periodicity_tolerance"],
                         "change per cycle": changes}
                 else:
-                    results = analyse_injection(data, cfg, n_cycle, start, _control(cfg))
+                    results = analyse_injection(data, cfg, n_cycle, start, control_series(cfg))
             except Exception as exc:  # noqa: BLE001 (the run's data stay; say why there is no report)
                 info["analysis error"] = f"{type(exc).__name__}: {exc}"
         results = comm.bcast(results, root=0)
@@ -391,7 +390,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
     return 0
 
 
-def _control(cfg: dict) -> dict | None:
+def control_series(cfg: dict) -> dict | None:
     """The control run's series (protocol.control), if it has any."""
     where = cfg["protocol"]["control"]
     if not where or Path(where).resolve() == Path(cfg["output"]["directory"]).resolve():
@@ -421,6 +420,6 @@ def rewrite_report(cfg: dict) -> dict:
             import h5py
             with h5py.File(ckpt, "r") as f:
                 start.update({k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()})
-        results = analyse_injection(data, cfg, n, start, _control(cfg))
+        results = analyse_injection(data, cfg, n, start, control_series(cfg))
     write_report(outdir, cfg, info, results, data, n)
     return results

@@ -470,8 +470,8 @@ def figures_injection(outdir: Path, data: dict, res: dict, cfg: dict, n: int) ->
     a.plot(tm, up, "C1", lw=1, label="upper envelope")
     a.plot(tm, lo, "C2", lw=1, label="lower envelope")
     a.plot(tm, mid, "k", lw=1.5, label="envelope mean")
-    from partitioned.physiology import _control
-    control = _control(cfg)
+    from partitioned.physiology import control_series
+    control = control_series(cfg)
     if control is not None and len(control["time"]) >= n:
         ct, _, _, cmid = cycle_envelopes(control["time"], control["poroelastic.icp"], n)
         a.plot(ct, cmid, color="0.4", ls="--", lw=1, label="control (no injection)")

@@ -32,6 +32,7 @@ from partitioned import checkpoint as ckpt
 from partitioned.config import end_time
 from foundation.interface_fields import FIELD_KIND
 from partitioned.monolithic import MonolithicSolver
+from partitioned.stepping import solve_steps
 from partitioned.partitioned_solver import PartitionedSolver
 from partitioned.outputs import (FieldWriter, QuantityRecorder, plot_quantities, select_quantities,
                                  write_summary)
@@ -261,7 +262,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
                  "status": "running", "attempts": attempts})
     if comm.rank == 0:
         write_summary(outdir, info)   # says "running" until the run ends (a killed run keeps it)
-    bar = _progress(len(times), first, progress and comm.rank == 0)
+    bar = progress_bar(len(times), first, progress and comm.rank == 0)
     status, t_loop, last_checkpoint = "completed", _time.perf_counter(), first if resume else None
     recorded = first  # steps whose row is in quantities.csv
     ended = None      # (how, detail) when the loop ends early
@@ -275,17 +276,14 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True, *, resume: bool = 
     restore_sigterm = _raise_on_sigterm()
     setup_time = 0.0   # interface Newton: building and factorising J (couplers/newton.py)
     try:
-        for k in range(first, len(times)):
-            t = times[k]
-            report = solver.solve_step(k, t)
-            its = report.iterations
+        for res in solve_steps(solver, problem, times, first):
+            k, t, its = res.step, res.time, res.iterations
             iterations.append(its)
-            for name, seconds in getattr(report, "wall_time", {}).items():
+            for name, seconds in res.participant_time.items():
                 participant_time[name] = participant_time.get(name, 0.0) + seconds
-            setup_time += getattr(report, "setup_time", 0.0)
-            problem.accept_step(t)
+            setup_time += res.setup_time
             row = {"time": t, "step": k, "iterations": its,
-                   **select_quantities(problem.quantities(t), cfg["output"]["quantities"])}
+                   **select_quantities(res.quantities, cfg["output"]["quantities"])}
             _collective(comm, lambda: recorder.record(row), str(recorder.path))
             recorded = k + 1
             _collective(comm, lambda: fields.write(k, t), f"{outdir}/fields")
@@ -367,7 +365,7 @@ class _NoBar:
     def close(self): pass
 
 
-def _progress(total: int, initial: int, enabled: bool):
+def progress_bar(total: int, initial: int, enabled: bool):
     if not enabled:
         return _NoBar()
     from tqdm import tqdm

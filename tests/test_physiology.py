@@ -172,7 +172,7 @@ def test_cisterns_carry_no_brinkman_term(cns_coarse):
     A = {}
     for name, regions in (("open", ("cranial_sas",)), ("seed", ("cranial_sas", "cisterns"))):
         fl = FluidSolver(sub, "axisymmetric", P.DEFAULTS, 0.0125,
-                         terms={"trabecular_regions": regions, "dura": False})
+                         terms={"trabecular_regions": regions, "dura": False, "injection": False})
         A[name] = fl.A
     D = A["seed"].copy()
     D.axpy(-1.0, A["open"])
