@@ -97,8 +97,12 @@ class Scene:
                      f"({n_steps} steps)")
         if sol["kind"] == "partitioned":
             acc = sol["acceleration"]
-            lines.append(f"  solver   : partitioned, {sol['scheme']} Dirichlet-Neumann, {acc['type']} "
-                         f"(omega {acc['omega']:g}), rtol {sol['relative_tolerance']:g}, "
+            settings = ", ".join(f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}"
+                                 for k, v in acc.items() if k != "type")
+            tr = sol["transmission"]
+            lines.append(f"  solver   : partitioned, {sol['scheme']}, transmission Sigma {tr['sigma']} / "
+                         f"Gamma^d {tr['dura']}, {acc['type']} ({settings}), "
+                         f"rtol {sol['relative_tolerance']:g}, "
                          f"iterations {sol['min_iterations']}..{sol['max_iterations']} "
                          f"(on max: {sol['on_max_iterations']})")
         else:

@@ -115,3 +115,18 @@ def test_mesh_command_writes_mesh_picture_and_report(tmp_path, capsys):
     assert "spinal_sas" in out and "sigma_spinal" in out and "dura" in out
     for f in ("mesh.xdmf", "mesh.png", "report.txt", "report.json"):
         assert (tmp_path / "mesh" / f).exists(), f
+
+
+@pytest.mark.parametrize("acceleration", ["constant", "aitken", "iqn-ils", "iqn-imvj", "interface-newton"])
+def test_scene_description_names_every_acceleration(acceleration):
+    """``partitioned run`` prints the scene first: it must work for every
+    acceleration type (each has its own keys; interface Newton has no omega)
+    and say which transmission each interface uses."""
+    from partitioned.config import ACCELERATION_SCHEMA
+    cfg = load_config("configs/cns.toml", ["solver.kind=partitioned",
+                                           f"solver.acceleration.type={acceleration}",
+                                           "solver.transmission.sigma=robin"])
+    line = next(l for l in Scene.from_config(cfg).describe().splitlines() if "solver   :" in l)
+    assert acceleration in line and "Sigma robin" in line and "Gamma^d dirichlet-neumann" in line
+    for key in ACCELERATION_SCHEMA[acceleration]:
+        assert key in line
