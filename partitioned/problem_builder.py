@@ -72,7 +72,7 @@ def build_problem(cfg: dict, scene, bundle=None) -> CoupledProblem:
         # held where it ends: the cranial attachment, Gamma^e, or a segment's cut
         held = tuple(n for n in ("rigid_wall", "dura_end", "open_cranial", "open_caudal")
                      if tag_present(sub.facet_tags, T.FACET[n]))
-        subs["dura"] = DuraSolver(sub, mode, params, dt, held=held, petsc_options=petsc)
+        subs["dura"] = DuraSolver(sub, mode, params, dt, terms={"held": held}, petsc_options=petsc)
     valve = None
     if phys["absorption_valve"]:
         # absolute [Pa], the scale of the fluid's absorption_pressure output (it adds

@@ -32,6 +32,7 @@ import dolfinx.fem
 import dolfinx.fem.petsc
 
 from foundation import compat
+from foundation import tags as T
 from subsolvers.linear_solver import DirectSolver
 
 
@@ -85,7 +86,6 @@ def tag_present(tags, value: int) -> bool:
 
 def require_tags(subsolver: str, tags, names, kind: str):
     """Raise :class:`MissingTagError` naming the first absent tag."""
-    from foundation import tags as T
     table = T.CELL if kind == "cell" else T.FACET
     for name in names:
         if not tag_present(tags, table[name]):
@@ -105,10 +105,10 @@ def assemble_vector(L):
     return b
 
 
-def zero_rows(M, rows, diag: float = 0.0):
+def zero_rows(M, rows):
     """Zero the given local rows of a Mat (e.g. Dirichlet rows of a B block)."""
     start = M.getOwnershipRange()[0]
-    M.zeroRows(np.asarray(rows, dtype=np.int32) + start, diag=diag)
+    M.zeroRows(np.asarray(rows, dtype=np.int32) + start, diag=0.0)
     return M
 
 

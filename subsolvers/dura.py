@@ -45,7 +45,7 @@ gdim components).
 **Pre-traction.** The rest pressure p_0 is balanced by t^pre = −p_0 n (seed
 sec. "Initial and boundary conditions"); by default every pressure is a
 deviation from p_0 (docs/model.md §3) and t^pre cancels with the p_0 part of t^f.
-The term ``"pre_traction"`` adds it explicitly (−p_0 × the pressure shape
+The term ``pre_traction`` adds it explicitly (−p_0 × the pressure shape
 vector) for a fluid solved in absolute pressure.
 
 **Normal.** ``ufl.CellNormal`` of a facet mesh flips sign per cell and per
@@ -54,11 +54,21 @@ P^τ = I − n⊗n, (n·d)(n·v)), so it is sign-safe. Odd quantities (a pressur
 load, the enclosed-volume change) use the outward normal
 ``n_out = sign(n·ref) n`` with a reference vector field pointing away from
 the axis (axisymmetric: (r, 0)) or the centreline (3D default: away from the
-x[2] axis, (x, y, 0)); pass ``outward_reference`` for another geometry.
+x[2] axis, (x, y, 0)); pass the term ``outward_reference`` for another
+geometry.
+
+Equation numbers in the comments of the forms are the manuscript's (Z. Li,
+K. Feng, H. Gomez, "Mechanistic multiphysics modeling reveals how blood
+pulsation drives CSF flow, pressure, and brain deformation under
+physiological and injection conditions", Purdue University): (8) the
+projectors P^n, P^τ, (9) the membrane momentum balance (σ^d is the
+unnumbered display after it), (10a-b) the Γ^d interface conditions, (14)
+t^pre, (15) no slip on Γ^r ∪ Γ^e (the held ends), (B4) the weak form G^d.
 """
 from __future__ import annotations
 
-from typing import Callable, Iterable, Mapping
+import dataclasses
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import ufl
@@ -74,28 +84,35 @@ from foundation import tags as T
 from subsolvers.base import (CouplingInput, CouplingOutput, SubmeshData, Subsolver,
                              assemble_matrix, assemble_vector, require_tags, zero_rows)
 from subsolvers.coordinates import Coordinates
-
-#: terms switched on by default
-DEFAULT_TERMS = ("inertia", "membrane", "shear", "support")
-#: every known term
-ALL_TERMS = DEFAULT_TERMS + ("pre_traction",)
-#: the Dirichlet (held) ends of the membrane: cranial attachment and Γ^e
-DEFAULT_HELD = ("rigid_wall", "dura_end")
+from subsolvers.terms import Terms
 
 
-def _resolve_terms(terms) -> set:
-    if terms is None:
-        out = set(DEFAULT_TERMS)
-    elif isinstance(terms, Mapping):
-        out = set(DEFAULT_TERMS)
-        for k, on in terms.items():
-            (out.add if on else out.discard)(k)
-    else:
-        out = set(terms)
-    unknown = out - set(ALL_TERMS)
-    if unknown:
-        raise ValueError(f"dura: unknown terms {sorted(unknown)}; known: {ALL_TERMS}")
-    return out
+@dataclasses.dataclass(frozen=True)
+class DuraTerms(Terms):
+    """Switches and extra data of :class:`DuraSolver`."""
+
+    owner = "dura"
+
+    #: inertia ξρ^d ∂u/∂t [seed (9), (B4)]
+    inertia: bool = True
+    #: plane stress λ^d (∇_τ·d) I + μ^d (J^plane + J^planeᵀ), hoop strain included
+    membrane: bool = True
+    #: transverse shear k^d μ^d (J^shear + J^shearᵀ)
+    shear: bool = True
+    #: normal support of the epidural fat, t^e = −k^e (n⊗n) d^d [Pa]
+    support: bool = True
+    #: the pre-traction t^pre = −p_0 n [Pa] (seed (14)) as an explicit load,
+    #: for a fluid solved in absolute pressure
+    pre_traction: bool = False
+    #: facet-tag names (vertices in 2D, edges in 3D) where u = 0 [m/s], all
+    #: required (MissingTagError): the cranial attachment and Γ^e (seed (15))
+    held: Sequence[str] = ("rigid_wall", "dura_end")
+    #: prescribed normal pressure p(t) [Pa] on the membrane (positive pushes
+    #: outward), for standalone use and tests
+    pressure: Callable[[float], float] | None = None
+    #: x -> (gdim, N) array, the direction "outward" is measured against;
+    #: None: :func:`default_reference` of the mode
+    outward_reference: Callable | None = None
 
 
 def default_reference(mode: str, gdim: int) -> Callable:
@@ -113,137 +130,164 @@ class DuraSolver(Subsolver):
     ----------
     submesh : SubmeshData whose ``mesh`` is the facet mesh of Γ^d (tdim =
         gdim − 1) and whose ``facet_tags`` (vertices in 2D, edges in 3D) mark
-        the held ends (default ``rigid_wall`` and ``dura_end``, u = 0 there)
-        and, optionally, spinal levels ``level_*`` for QoIs.
+        the held ends (``terms.held``) and, optionally, spinal levels
+        ``level_*`` for QoIs.
     mode : ``"axisymmetric"`` or ``"cartesian"``.
     params : name -> float (parameters.TABLE names, SI); missing entries take
         the Table 1 defaults.
     dt : time step [s].
-    terms : None (``DEFAULT_TERMS``), an iterable of term names, or a mapping
-        name -> bool applied over the defaults. Terms: ``inertia`` (ξρ^d ∂u/∂t),
-        ``membrane`` (plane stress, incl. hoop strain), ``shear`` (k^d μ^d
-        transverse shear), ``support`` (epidural fat k^e), ``pre_traction``.
+    terms : a :class:`DuraTerms`, a mapping of its field names (an unknown
+        name is an error) or None (the defaults). After construction
+        ``self.terms`` holds the resolved terms (``outward_reference`` set).
     petsc_options : extra options of the direct solver.
-    held : facet-tag names where u = 0 (all required: MissingTagError).
-    pressure : optional prescribed normal pressure p(t) [Pa] on the membrane
-        (positive pushes outward), for standalone use and tests.
-    outward_reference : x -> (gdim, N) array, the direction "outward" is
-        measured against (see :func:`default_reference`).
     """
 
     name = "dura"
 
     def __init__(self, submesh: SubmeshData, mode: str, params: Mapping, dt: float,
-                 terms=None, petsc_options=None, *, held: Iterable[str] = DEFAULT_HELD,
-                 pressure: Callable[[float], float] | None = None,
-                 outward_reference: Callable | None = None):
+                 terms: DuraTerms | Mapping | None = None, petsc_options=None):
         super().__init__(petsc_options)
+        self.terms = DuraTerms.of(terms)
         mesh = submesh.mesh
         self.submesh = submesh
         self.mesh = mesh
         self.comm = mesh.comm
         self.dt = float(dt)
-        self.terms = _resolve_terms(terms)
         self.params = {**P.DEFAULTS, **dict(params)}
         tdim, gdim = mesh.topology.dim, mesh.geometry.dim
         if tdim != gdim - 1:
             raise ValueError(f"dura: expects a facet mesh (tdim = gdim - 1), got tdim={tdim}, gdim={gdim}")
-        self.c = c = Coordinates(mesh, mode)
-        self.mode = c.mode
+        self.c = Coordinates(mesh, mode)
+        self.mode = self.c.mode
         self.gdim = gdim
-        self.held = tuple(held)
-        ftags = submesh.facet_tags
-        require_tags(self.name, ftags, self.held, "facet")
+        self.terms = self.terms.replace(
+            held=tuple(self.terms.held),
+            outward_reference=self.terms.outward_reference or default_reference(self.mode, gdim))
+        require_tags(self.name, submesh.facet_tags, self.terms.held, "facet")
 
-        # ------------------------------------------------------------ spaces
-        self.W = W = compat.function_space(mesh, ("Lagrange", 2, (gdim,)))
+        self._create_spaces()
+        self._locate_held_dofs()
+        self._set_constants()
+        self._assemble_operators()
+        self._assemble_load_shapes()
+        self._build_coupling_blocks()
+        self._prepare_quantities()
+
+    # -------------------------------------------------------------- spaces
+    def _create_spaces(self):
+        """P2 vector space W (gdim components) of u, the state Functions and
+        the outward reference field."""
+        self.W = W = compat.function_space(self.mesh, ("Lagrange", 2, (self.gdim,)))
         self.bs = W.dofmap.index_map_bs
         self.n_owned = W.dofmap.index_map.size_local
         self.solution = dolfinx.fem.Function(W, name="dura_velocity")  # u [m/s]
         self.u_n = dolfinx.fem.Function(W, name="dura_velocity_previous")
         self.d_n = dolfinx.fem.Function(W, name="dura_displacement_previous")
         self.d = dolfinx.fem.Function(W, name="dura_displacement")  # d_n + dt u
-        self._ref_fn = outward_reference or default_reference(self.mode, gdim)
         self.reference = dolfinx.fem.Function(W, name="outward_reference")
-        self.reference.interpolate(self._ref_fn)
+        self.reference.interpolate(self.terms.outward_reference)
         self.reference.x.scatter_forward()
 
-        # held dofs (blocked node indices, local incl. ghosts) -> unrolled owned rows
+    def _locate_held_dofs(self):
+        """Held dofs (u = 0, seed (15)): blocked node indices (local incl.
+        ghosts) and their unrolled owned rows."""
+        mesh, ftags, held = self.mesh, self.submesh.facet_tags, self.terms.held
+        tdim = mesh.topology.dim
         fdim = tdim - 1
         mesh.topology.create_connectivity(fdim, tdim)
         held_entities = np.unique(np.concatenate(
-            [ftags.find(T.FACET[name]) for name in self.held] or [np.zeros(0, np.int32)]
-        )).astype(np.int32) if self.held else np.zeros(0, np.int32)
-        held_nodes = dolfinx.fem.locate_dofs_topological(W, fdim, held_entities)
+            [ftags.find(T.FACET[name]) for name in held] or [np.zeros(0, np.int32)]
+        )).astype(np.int32) if held else np.zeros(0, np.int32)
+        held_nodes = dolfinx.fem.locate_dofs_topological(self.W, fdim, held_entities)
         self.held_nodes = np.asarray(held_nodes, dtype=np.int32)
         rows = (self.bs * self.held_nodes[:, None] + np.arange(self.bs)[None, :]).ravel()
         self.held_rows = rows[rows < self.n_owned * self.bs].astype(np.int32)
 
-        # --------------------------------------------------------- constants
+    def _set_constants(self):
+        """Material constants; as fem.Constant the generated code is
+        independent of the values (one JIT compile serves every parameter
+        set and dt)."""
         p = self.params
         lam, mu = P.lame_dura(p["dura_youngs_modulus"], p["dura_poisson_ratio"])
-        self.lame = (lam, mu)
-        self.k_e = P.epidural_support(p)
-        # fem.Constant keeps the generated code independent of the values
-        # (one JIT compile serves every parameter set and dt).
-        const = lambda v: dolfinx.fem.Constant(mesh, PETSc.ScalarType(v))  # noqa: E731
-        self._xi = const(p["dura_thickness"])
-        self._rho = const(p["dura_density"])
+        self.lame = (lam, mu)                           # λ^d, μ^d (plane stress) [Pa]
+        self.k_e = P.epidural_support(p)                # k^e [Pa/m]
+        const = lambda v: dolfinx.fem.Constant(self.mesh, PETSc.ScalarType(v))  # noqa: E731
+        self._xi = const(p["dura_thickness"])           # ξ [m]
+        self._rho = const(p["dura_density"])           # ρ^d [kg/m^3]
         self._lam = const(lam)
         self._mu = const(mu)
-        self._kd = const(p["dura_shear_correction"])
+        self._kd = const(p["dura_shear_correction"])   # k^d [1]
         self._ke = const(self.k_e)
 
-        # ------------------------------------------------------------- forms
+    # --------------------------------------------------------------- forms
+    def _assemble_operators(self):
+        """Mass M and stiffness K of the weak form G^d [seed (B4)], and
+        A = ξρ^d/dt M + dt K."""
+        c, W = self.c, self.W
         u, v = ufl.TrialFunction(W), ufl.TestFunction(W)
         # Sign-safe: n enters only through n⊗n and I − n⊗n below.
-        self.n = n = ufl.CellNormal(mesh)
+        self.n = n = ufl.CellNormal(self.mesh)
         r = c.r
-        dx = ufl.dx(domain=mesh)
-        self._forms = {}
+        dx = ufl.dx(domain=self.mesh)
+        # inertia ξρ^d ∂u/∂t · v [seed (9), (B4)]; the 1/dt is applied in A
         mass = self._xi * self._rho * ufl.inner(u, v) * r * dx
         k_form = None
-        if self.terms & {"membrane", "shear"}:
+        if self.terms.membrane or self.terms.shear:
+            # membrane and shear stress ξ σ^d(d) : ∇_τ v [seed (9), (B4)]
             k_form = self._xi * ufl.inner(self.stress(u), c.grad(v)) * r * dx
-        if "support" in self.terms:
+        if self.terms.support:
+            # epidural support −t^e · v = k^e (n·d)(n·v) [seed (9), t^e]
             ks = self._ke * ufl.dot(n, u) * ufl.dot(n, v) * r * dx
             k_form = ks if k_form is None else k_form + ks
-        self.M = assemble_matrix(mass) if "inertia" in self.terms else None
+        self.M = assemble_matrix(mass) if self.terms.inertia else None
         self.K = assemble_matrix(k_form) if k_form is not None else None
         if self.M is None and self.K is None:
             raise ValueError("dura: no term left (need inertia and/or stiffness)")
         self._assemble_A()
 
-        # outward normal for odd quantities (pressure load, volume change)
-        self.n_out = ufl.sign(ufl.dot(n, self.reference)) * n
+    def _assemble_load_shapes(self):
+        """The outward normal n_out for odd quantities, the pressure shape
+        ∫ n_out·v r (load of a unit pressure, [m^2] per Pa), the radial shape
+        and the r-weighted area; the prescribed loads (``pressure``, the
+        pre-traction t^pre = −p_0 n [seed (14)])."""
+        v = ufl.TestFunction(self.W)
+        r = self.c.r
+        dx = ufl.dx(domain=self.mesh)
+        self.n_out = ufl.sign(ufl.dot(self.n, self.reference)) * self.n
         self.pressure_shape = assemble_vector(ufl.dot(self.n_out, v) * r * dx)  # [m^2] per Pa
         e_rad = self.reference / ufl.sqrt(ufl.dot(self.reference, self.reference))
         self.radial_shape = assemble_vector(ufl.dot(e_rad, v) * r * dx)
-        one = dolfinx.fem.Constant(mesh, PETSc.ScalarType(1.0))
+        one = dolfinx.fem.Constant(self.mesh, PETSc.ScalarType(1.0))
         self.weighted_area = self.comm.allreduce(
             dolfinx.fem.assemble_scalar(dolfinx.fem.form(one * r * dx)), op=MPI.SUM)
-
         self._loads: list[tuple[PETSc.Vec, Callable[[float], float]]] = []
-        if pressure is not None:
-            self._loads.append((self.pressure_shape, pressure))
-        if "pre_traction" in self.terms:
-            p0 = p["rest_pressure"]
+        if self.terms.pressure is not None:
+            self._loads.append((self.pressure_shape, self.terms.pressure))
+        if self.terms.pre_traction:
+            p0 = self.params["rest_pressure"]
             self._loads.append((self.pressure_shape, lambda t: -p0))
 
-        # ----------------------------------------------------- coupling data
+    # ---------------------------------------------------- coupling blocks
+    def _build_coupling_blocks(self):
+        """Input ``fluid_reaction`` (B = identity, held rows zeroed) and
+        output ``dura_velocity`` (O = identity), on every owned node."""
         owned_nodes = np.arange(self.n_owned, dtype=np.int32)
         B = self._identity()
         zero_rows(B, self.held_rows)
         self.B = B
         self.O = self._identity()
         self.inputs["fluid_reaction"] = CouplingInput(
-            "fluid_reaction", W, owned_nodes, B, "N (axisymmetric: N/rad)")
+            "fluid_reaction", self.W, owned_nodes, B, "N (axisymmetric: N/rad)")
         self.outputs["dura_velocity"] = CouplingOutput(
-            "dura_velocity", W, owned_nodes, self.O, "m/s")
+            "dura_velocity", self.W, owned_nodes, self.O, "m/s")
 
-        # node data for QoIs
+    def _prepare_quantities(self):
+        """Node data of the QoIs: radial unit vectors and the owned nodes of
+        each tagged spinal level."""
+        W, ftags = self.W, self.submesh.facet_tags
+        fdim = self.mesh.topology.dim - 1
         self._x_nodes = W.tabulate_dof_coordinates()
-        ref = np.asarray(self._ref_fn(self._x_nodes.T), dtype=float).T  # (nodes, gdim)
+        ref = np.asarray(self.terms.outward_reference(self._x_nodes.T), dtype=float).T  # (nodes, gdim)
         norm = np.linalg.norm(ref, axis=1)
         self._e_rad_nodes = ref / np.where(norm > 0, norm, 1.0)[:, None]
         self._levels = {}
@@ -260,14 +304,18 @@ class DuraSolver(Subsolver):
         """σ^d(d) [Pa] as a 3x3 (axisymmetric, cylindrical frame) or gdim x gdim
         tensor; ∇_τ d = c.grad(d) (tangential on a facet mesh, with hoop strain)."""
         c, n = self.c, self.n
-        G = c.grad(d)
-        Pt = c.tangent_projector(n)
-        Pn = c.normal_projector(n)
+        G = c.grad(d)                       # ∇_τ d
+        Pt = c.tangent_projector(n)         # P^τ = I − n⊗n  [seed (8)]
+        Pn = c.normal_projector(n)          # P^n = n⊗n      [seed (8)]
         sigma = 0
-        if "membrane" in self.terms:
+        if self.terms.membrane:
+            # plane stress  λ^d (∇_τ·d) I + μ^d (J^plane + J^planeᵀ),
+            # J^plane = P^τ ∇_τd P^τ  [seed, σ^d after (9)]
             Jp = Pt * G * Pt
             sigma = self._lam * ufl.tr(G) * c.identity() + self._mu * (Jp + Jp.T)
-        if "shear" in self.terms:
+        if self.terms.shear:
+            # transverse shear  k^d μ^d (J^shear + J^shearᵀ),
+            # J^shear = P^τ ∇_τd P^n + P^n ∇_τd P^τ  [seed, σ^d after (9)]
             Js = Pt * G * Pn + Pn * G * Pt
             sigma = sigma + self._kd * self._mu * (Js + Js.T)
         return sigma

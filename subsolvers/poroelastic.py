@@ -42,6 +42,15 @@ enters only through the input block B:
 
 All integrals carry the coordinate weight ``c.r`` (2*pi dropped).
 
+Equation numbers in the comments of the forms are the manuscript's (Z. Li,
+K. Feng, H. Gomez, "Mechanistic multiphysics modeling reveals how blood
+pulsation drives CSF flow, pressure, and brain deformation under
+physiological and injection conditions", Purdue University): (5) two-field
+Biot, (7) the source g, (11a-d) transmission conditions (flux, momentum,
+normal stress, BJS), (12) Winkler supports, (B2a-c) three-field Biot
+(momentum, total pressure, mass), (B3) its weak form G^p, (B5) the coupled
+weak form.
+
 Inputs : ``fluid_velocity`` [m/s], aux P2 vector space on this mesh (the
          collapsed displacement space), read on Sigma dofs.
 Outputs: ``porous_pressure`` [Pa] (deviation from p_0), aux P1 space;
@@ -49,9 +58,9 @@ Outputs: ``porous_pressure`` [Pa] (deviation from p_0), aux P1 space;
 """
 from __future__ import annotations
 
+import dataclasses
 import math
-import time
-from typing import Callable, Mapping
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import ufl
@@ -70,9 +79,11 @@ from subsolvers.base import (CouplingInput, CouplingOutput, MissingTagError,
                              Subsolver, assemble_matrix, assemble_vector,
                              require_tags, tag_present, zero_rows)
 from subsolvers.coordinates import Coordinates
+from subsolvers.linear_solver import LinearSolverError
+from subsolvers.terms import Terms
 
 # Winkler support on each Sigma part: (parameter name, the seed's direction:
-# "full" = -k d, "normal" = -k (n x n) d); terms["winkler_direction"] overrides it
+# "full" = -k d, "normal" = -k (n x n) d); terms.winkler_direction overrides it
 WINKLER = {
     "sigma_cranial": ("trabecular_stiffness", "full"),
     "sigma_brain_stem": ("trabecular_stiffness", "normal"),
@@ -87,12 +98,51 @@ REGION_MODULUS = {
 _AXIS_TOL = 1e-12  # [m] a mesh touching r = 0 to round-off has an axis
 
 
+@dataclasses.dataclass(frozen=True)
+class PoroelasticTerms(Terms):
+    """Switches and extra data of :class:`PoroelasticSolver`.
+
+    Facets are tag names of :data:`foundation.tags.FACET` (or tag values).
+    The ufl expressions may use ``ufl.SpatialCoordinate(submesh.mesh)``; each
+    is assembled once, ``rhs(t)`` only scales it by its amplitude(t) [1].
+    """
+
+    owner = "poroelastic"
+
+    #: Winkler supports f^W on the Sigma parts of :data:`WINKLER` (seed (12))
+    winkler_supports: bool = True
+    #: {Sigma part: "normal" | "full"}: overrides the seed's direction of
+    #: :data:`WINKLER` on that part (e.g. "full" on sigma_brain_stem: an axial
+    #: restraint of a straight column)
+    winkler_direction: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    #: ISF source g = Q^blood(t)/V^p in the parenchyma (seed (7)); None: on
+    #: when the mesh has parenchyma cells
+    blood_inflow: bool | None = None
+    #: facets with d = 0 [m]
+    clamped: Sequence = ()
+    #: [(facet, component)] with d_component = 0 [m]
+    roller: Sequence = ()
+    #: facets with p = 0 [Pa, deviation from p_0]
+    drained: Sequence = ()
+    #: [(amplitude(t), ufl vector f [N/m^3])], body force of the momentum row
+    body_force: Sequence = ()
+    #: [(facet, amplitude(t), ufl vector h [Pa])], applied load added to sigma^p n^p
+    traction: Sequence = ()
+    #: [(amplitude(t), ufl scalar [1/s])], added to g
+    fluid_source: Sequence = ()
+    #: [(facet, amplitude(t), ufl scalar m [m/s])], prescribed inflow
+    #: K grad p . n^p (added to the Sigma flux there)
+    boundary_inflow: Sequence = ()
+    #: {level: height [m] along the caudocranial coordinate} of the spinal
+    #: levels for the cord-displacement QoIs (see PoroelasticSolver.quantities)
+    level_positions: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    #: index of the caudocranial coordinate [1] (2 for the 3D generators,
+    #: which build z up)
+    axial_direction: int = 1
+
+
 def _facet_value(name):
     return int(name) if isinstance(name, (int, np.integer)) else T.FACET[name]
-
-
-def _cell_value(name):
-    return int(name) if isinstance(name, (int, np.integer)) else T.CELL[name]
 
 
 def _extraction(Vaux, parent_map, W, dofs_blocks):
@@ -132,31 +182,13 @@ class PoroelasticSolver(Subsolver):
     params : mapping name -> float (Table 1 names, SI), merged over
         :data:`foundation.parameters.DEFAULTS`.
     dt : time step [s].
-    terms : optional switches and extra data:
-        ``winkler_supports`` (bool, default True);
-        ``winkler_direction``: {sigma part: "normal" | "full"}, overriding the
-        seed's direction of :data:`WINKLER` on that part (an axial restraint
-        of a straight column: "full" on sigma_brain_stem);
-        ``blood_inflow`` (bool, default: True when parenchyma cells exist);
-        ``clamped``: facet names with d = 0;
-        ``roller``: [(facet name, component)] with d_component = 0;
-        ``drained``: facet names with p = 0 (deviation from p_0);
-        ``body_force``: [(amplitude(t), ufl vector)] [N/m^3];
-        ``traction``: [(facet name, amplitude(t), ufl vector)] [Pa], an
-        applied load added to sigma^p n^p;
-        ``fluid_source``: [(amplitude(t), ufl scalar)] [1/s], added to g;
-        ``boundary_inflow``: [(facet name, amplitude(t), ufl scalar)] [m/s],
-        prescribed inflow K grad p . n^p (added to the Sigma flux there);
-        ``level_positions``: {level: height [m] along the caudocranial
-        coordinate} of the spinal levels for the cord-displacement QoIs (see
-        :meth:`quantities`);
-        ``axial_direction`` [1]: index of the caudocranial coordinate (2 for
-        the 3D generators, which build z up).
-        The ufl expressions may use ``ufl.SpatialCoordinate(submesh.mesh)``;
-        each is assembled once, rhs(t) only scales it.
+    terms : a :class:`PoroelasticTerms`, a mapping of its field names (an
+        unknown name is an error) or None (the defaults). After construction
+        ``self.terms`` holds the resolved terms (``blood_inflow`` decided).
     petsc_options : extra options for :class:`DirectSolver`.
     blood_inflow : callable t -> Q^blood [m^3/s], the cardiac driver (the
-        builder passes the seed's waveform, which is also the default).
+        builder passes the seed's waveform, which is also the default). A
+        time signal, not a switch: the switch is ``terms.blood_inflow``.
     """
 
     name = "poroelastic"
@@ -164,34 +196,42 @@ class PoroelasticSolver(Subsolver):
     field_names = ("displacement", "pore_pressure", "total_pressure")
 
     def __init__(self, submesh, mode: str, params: Mapping, dt: float,
-                 terms: Mapping | None = None, petsc_options=None,
+                 terms: PoroelasticTerms | Mapping | None = None, petsc_options=None,
                  blood_inflow: Callable[[float], float] = signals.blood_inflow):
         super().__init__(petsc_options)
-        t0 = time.perf_counter()
-        self.timings = {}
+        self.terms = PoroelasticTerms.of(terms)
         self.submesh = submesh
-        mesh = submesh.mesh
-        self.mesh = mesh
-        self.comm = mesh.comm
-        self.c = c = Coordinates(mesh, mode)
-        self.mode = c.mode
-        self.dt = dt = float(dt)
-        self.params = prm = {**DEFAULTS, **dict(params)}
-        terms = dict(terms or {})
-        self.terms = terms
-        self.axial = int(terms.get("axial_direction", 1))
-        ct, ft = submesh.cell_tags, submesh.facet_tags
-        tdim = mesh.topology.dim
-        fdim = tdim - 1
-        gdim = mesh.geometry.dim
-        mesh.topology.create_connectivity(fdim, tdim)
+        self.mesh = submesh.mesh
+        self.comm = self.mesh.comm
+        self.c = Coordinates(self.mesh, mode)
+        self.mode = self.c.mode
+        self.dt = float(dt)
+        self.params = {**DEFAULTS, **dict(params)}
+        self._blood_inflow = blood_inflow
+        self.axial = int(self.terms.axial_direction)
 
-        # ------------------------------------------------------ regions/tags
+        self._check_regions_and_tags()
+        self._create_spaces()
+        self._set_material()
+        self._set_boundary_conditions()
+        fluid_velocity_form = self._assemble_operators()
+        self._assemble_sources()
+        self._build_coupling_blocks(fluid_velocity_form)
+        self._build_quantities()
+        self.pressure_level_free = self._pressure_level_free()
+
+    # ---------------------------------------------------- regions and tags
+    def _check_regions_and_tags(self):
+        """Porous regions present (every cell tagged with one), Sigma parts,
+        the facets ``terms`` names, the axis; resolves ``terms.blood_inflow``
+        and the Winkler direction of each part."""
+        ct, ft, terms = self.submesh.cell_tags, self.submesh.facet_tags, self.terms
+        tdim = self.mesh.topology.dim
         self.regions = [r for r in REGION_MODULUS if tag_present(ct, T.CELL[r])]
         if not self.regions:
             raise MissingTagError("poroelastic: the mesh has no porous cell tag "
                                   "(parenchyma, brain_stem or spinal_cord)")
-        ncells = mesh.topology.index_map(tdim).size_local
+        ncells = self.mesh.topology.index_map(tdim).size_local
         bad = np.setdiff1d(np.unique(ct.values), [T.CELL[r] for r in REGION_MODULUS])
         if self.comm.allreduce(int(bad.size), op=MPI.MAX) > 0:
             raise ValueError(f"poroelastic: cell tags {bad.tolist()} are not porous regions")
@@ -199,52 +239,64 @@ class PoroelasticSolver(Subsolver):
         nc = self.comm.allreduce(ncells, op=MPI.SUM)
         if nt != nc:
             raise ValueError(f"poroelastic: {nc - nt} cells carry no region tag")
-        use_blood = terms.get("blood_inflow", "parenchyma" in self.regions)
+        use_blood = terms.blood_inflow
+        if use_blood is None:
+            use_blood = "parenchyma" in self.regions
         if use_blood:
             require_tags(self.name, ct, ["parenchyma"], "cell")
-        self.use_blood = bool(use_blood)
-        self._blood_inflow = blood_inflow
-        use_winkler = bool(terms.get("winkler_supports", True))
+        self.terms = terms = terms.replace(blood_inflow=bool(use_blood))
+
         directions = {s: d for s, (_, d) in WINKLER.items()}
-        for s, d in dict(terms.get("winkler_direction", {}) or {}).items():
+        for s, d in dict(terms.winkler_direction or {}).items():
             if s not in WINKLER or d not in WINKLER_DIRECTIONS:
                 raise ValueError(f"poroelastic: winkler_direction {s!r} = {d!r}; parts "
                                  f"{sorted(WINKLER)}, directions {WINKLER_DIRECTIONS}")
             directions[s] = d
         self.winkler_direction = directions
+
         self.sigma = [s for s in T.SIGMA if tag_present(ft, T.FACET[s])]
-        names = list(terms.get("clamped", ())) + list(terms.get("drained", ())) \
-            + [f for f, _ in terms.get("roller", ())] \
-            + [e[0] for e in terms.get("traction", ())] \
-            + [e[0] for e in terms.get("boundary_inflow", ())]
+        names = list(terms.clamped) + list(terms.drained) \
+            + [f for f, _ in terms.roller] \
+            + [e[0] for e in terms.traction] \
+            + [e[0] for e in terms.boundary_inflow]
         for name in names:
             if not tag_present(ft, _facet_value(name)):
                 raise MissingTagError(f"{self.name}: the mesh has no facet tag {name!r} "
                                       f"(value {_facet_value(name)}), which this scene needs")
-        if c.axisymmetric:
-            rmin = self.comm.allreduce(float(mesh.geometry.x[:, 0].min()) if
-                                       mesh.geometry.x.shape[0] else math.inf, op=MPI.MIN)
+        self.has_axis = False
+        if self.c.axisymmetric:
+            x = self.mesh.geometry.x
+            rmin = self.comm.allreduce(float(x[:, 0].min()) if x.shape[0] else math.inf,
+                                       op=MPI.MIN)
             self.has_axis = rmin < _AXIS_TOL
             if self.has_axis:
                 require_tags(self.name, ft, ["axis_porous"], "facet")
-        else:
-            self.has_axis = False
 
-        # ------------------------------------------------------------ spaces
-        P2 = compat.element(mesh, "Lagrange", 2, (gdim,))
+    # -------------------------------------------------------------- spaces
+    def _create_spaces(self):
+        """W = P2^gdim x P1 x P1 for (d, p, phi) and its collapsed sub-spaces
+        (the aux spaces of the coupling data)."""
+        mesh = self.mesh
+        # facet -> cell connectivity, to locate the dofs of tagged facets
+        mesh.topology.create_connectivity(mesh.topology.dim - 1, mesh.topology.dim)
+        P2 = compat.element(mesh, "Lagrange", 2, (mesh.geometry.dim,))
         P1 = compat.element(mesh, "Lagrange", 1)
         self.W = W = compat.function_space(mesh, compat.mixed_element([P2, P1, P1]))
-        self.V_d, self.map_d = compat.collapse(W.sub(0))
-        self.V_p, self.map_p = compat.collapse(W.sub(1))
-        self.V_phi, self.map_phi = compat.collapse(W.sub(2))
-        self.map_d = np.asarray(self.map_d, dtype=np.int32)
-        self.map_p = np.asarray(self.map_p, dtype=np.int32)
-        self.map_phi = np.asarray(self.map_phi, dtype=np.int32)
+        self.V_d, map_d = compat.collapse(W.sub(0))
+        self.V_p, map_p = compat.collapse(W.sub(1))
+        self.V_phi, map_phi = compat.collapse(W.sub(2))
+        self.map_d = np.asarray(map_d, dtype=np.int32)
+        self.map_p = np.asarray(map_p, dtype=np.int32)
+        self.map_phi = np.asarray(map_phi, dtype=np.int32)
         self.solution = dolfinx.fem.Function(W, name="poroelastic")
         self.previous = dolfinx.fem.Function(W, name="poroelastic_previous")
 
-        # ---------------------------------------------- region-wise material
-        DG0 = compat.function_space(mesh, ("DG", 0))
+    # ------------------------------------------------------------ material
+    def _set_material(self):
+        """Region-wise Lame parameters lambda^p, mu^p [Pa] (DG0, from E^p of
+        each region and nu^p) and the constants of the forms."""
+        ct, prm = self.submesh.cell_tags, self.params
+        DG0 = compat.function_space(self.mesh, ("DG", 0))
         lam, mu = dolfinx.fem.Function(DG0), dolfinx.fem.Function(DG0)
         nu = prm["tissue_poisson_ratio"]
         for region, key in REGION_MODULUS.items():
@@ -258,78 +310,119 @@ class PoroelasticSolver(Subsolver):
         lam.x.scatter_forward()
         mu.x.scatter_forward()
         self.lam, self.mu = lam, mu
-        alpha = prm["biot_coefficient"]
-        storage = prm["storage_coefficient"]
-        K = prm["permeability"] / prm["fluid_viscosity"]
-        beta = prm["slip_rate_coefficient"] * prm["fluid_viscosity"] / math.sqrt(prm["permeability"])
-        self.beta = beta
-        S = storage + alpha ** 2 / lam   # (c + alpha^2/lam) [1/Pa]
+        self._one = dolfinx.fem.Function(DG0)      # 1 on every cell (QoI areas, volumes)
+        self._one.x.array[:] = 1.0
 
-        # ---------------------------------------------------------- measures
+    # ------------------------------------------------- boundary conditions
+    def _set_boundary_conditions(self):
+        """Zero Dirichlet data: d_r = 0 on the axis, d = 0 on ``clamped``,
+        d_k = 0 on ``roller``, p = 0 on ``drained``. ``bc_dofs``: their owned
+        local rows (zeroed in R, B and the right-hand side)."""
+        ft, terms, W = self.submesh.facet_tags, self.terms, self.W
+        W_d = W.sub(0)
+
+        def facets(name):
+            return ft.indices[ft.values == _facet_value(name)]
+
+        sets = []
+        if self.has_axis:
+            sets.append((W_d.sub(0), facets("axis_porous")))
+        sets += [(W_d, facets(name)) for name in terms.clamped]
+        sets += [(W_d.sub(int(comp)), facets(name)) for name, comp in terms.roller]
+        sets += [(W.sub(1), facets(name)) for name in terms.drained]
+        self._bcs = [self._zero_bc(Wsub, f) for Wsub, f in sets]
+        nW = W.dofmap.index_map.size_local
+        bc_dofs = np.unique(np.concatenate([dofs for _, dofs in self._bcs] or
+                                           [np.zeros(0, np.int32)])).astype(np.int32)
+        self.bc_dofs = bc_dofs[bc_dofs < nW]          # owned local rows
+
+    def _zero_bc(self, Wsub, facets):
+        """(DirichletBC u = 0 on ``facets`` of sub-space ``Wsub``, its W dofs)."""
+        Vc, _ = compat.collapse(Wsub)
+        dofs = dolfinx.fem.locate_dofs_topological((Wsub, Vc), self.mesh.topology.dim - 1,
+                                                   np.asarray(facets, dtype=np.int32))
+        zero = dolfinx.fem.Function(Vc)
+        return dolfinx.fem.dirichletbc(zero, dofs, Wsub), np.asarray(dofs[0], dtype=np.int32)
+
+    # --------------------------------------------------------------- forms
+    def _assemble_operators(self):
+        """A (this step) and R (previous step: b = R x_n + sources); returns
+        the form of the fluid-velocity input block B. The p row is the seed's
+        mass row times dt."""
+        c, prm, dt, W = self.c, self.params, self.dt, self.W
+        mesh, ct, ft = self.mesh, self.submesh.cell_tags, self.submesh.facet_tags
+        lam, mu = self.lam, self.mu
+        alpha = prm["biot_coefficient"]
+        K = prm["permeability"] / prm["fluid_viscosity"]            # kappa/mu^f [m^2/(Pa s)]
+        beta = prm["slip_rate_coefficient"] * prm["fluid_viscosity"] \
+            / math.sqrt(prm["permeability"])                         # gamma mu^f/sqrt(kappa) [Pa s/m]
+        S = prm["storage_coefficient"] + alpha ** 2 / lam           # (c + alpha^2/lam) [1/Pa]
         dx = ufl.Measure("dx", domain=mesh, subdomain_data=ct)
         ds = ufl.Measure("ds", domain=mesh, subdomain_data=ft)
-        dS = ufl.Measure("dS", domain=mesh, subdomain_data=ft)
-        self._dx, self._ds, self._dS = dx, ds, dS
+        self._dx, self._ds = dx, ds
+        self._dS = ufl.Measure("dS", domain=mesh, subdomain_data=ft)
         r = c.r
         n = ufl.FacetNormal(mesh)            # n^p, outward from the tissue
-
+        eps = c.sym_grad
         d, p, phi = ufl.TrialFunctions(W)
         w, q, psi = ufl.TestFunctions(W)
-        eps = c.sym_grad
-        a = (2.0 * mu * ufl.inner(eps(d), eps(w)) - phi * c.div(w)) * r * dx \
-            + (-psi * c.div(d) - psi * phi / lam + alpha / lam * psi * p) * r * dx \
-            + (alpha / lam * q * phi - S * q * p
-               - dt * K * ufl.inner(ufl.grad(p), ufl.grad(q))) * r * dx
-        # previous-step operator: b = R x_n (+ sources)
-        dn, pn, phin = ufl.TrialFunctions(W)
+        dn, pn, phin = ufl.TrialFunctions(W)   # previous step (columns of R)
+        uf = ufl.TrialFunction(self.V_d)       # fluid velocity (columns of B)
+
+        # momentum [seed (B2a), (B3)]: sigma^p = -phi I + 2 mu eps(d) against eps(w)
+        momentum = (2.0 * mu * ufl.inner(eps(d), eps(w))      # elasticity   2 mu eps(d):eps(w)
+                    - phi * c.div(w))                         # total pressure   -phi div w
+        # total pressure [seed (B2b)]: phi = alpha p - lam div d
+        total_pressure = (-psi * c.div(d)                     # -psi div d
+                          - psi * phi / lam                   # -psi phi/lam
+                          + alpha / lam * psi * p)            # +(alpha/lam) psi p
+        # mass [seed (B2c)] times dt, backward Euler (the p_n, phi_n parts are in R)
+        mass = (alpha / lam * q * phi                         # (alpha/lam) dphi/dt
+                - S * q * p                                   # storage (c + alpha^2/lam) dp/dt
+                - dt * K * ufl.inner(ufl.grad(p), ufl.grad(q)))   # Darcy  -div(K grad p)
+        a = momentum * r * dx + total_pressure * r * dx + mass * r * dx
+        # previous step of the mass row: -(c + alpha^2/lam) q p_n + (alpha/lam) q phi_n
         Rform = (-S * q * pn + alpha / lam * q * phin) * r * dx
-        uf = ufl.TrialFunction(self.V_d)
         Bform = None
         for s in self.sigma:
             dsi = ds(T.FACET[s])
             Pt = c.tangent_projector(n)
+            # normal traction p^p n^p [seed (11b), (11c)] in the d row; the
+            # skeleton's share of the flux, q d.n^p [seed (11a)], in the p row
             a += (p * ufl.dot(w, n) + q * ufl.dot(d, n)) * r * dsi
+            # BJS [seed (11d)]: (beta/dt) P_tau d . w, the skeleton's share of the slip
             a += beta / dt * ufl.inner(c.vector(w), ufl.dot(Pt, c.vector(d))) * r * dsi
+            # BJS and flux of the previous step: d_n of (d - d_n)/dt
             Rform += (beta / dt * ufl.inner(c.vector(w), ufl.dot(Pt, c.vector(dn)))
                       + q * ufl.dot(dn, n)) * r * dsi
+            # the fluid's share: BJS -beta P_tau u^f . w [seed (11d)], flux
+            # dt q u^f . n^f [seed (11a)]
             term = (-beta * ufl.inner(c.vector(w), ufl.dot(Pt, c.vector(uf)))
                     - dt * q * ufl.dot(uf, n)) * r * dsi
             Bform = term if Bform is None else Bform + term
-            if use_winkler and s in WINKLER:
+            # Winkler support -w . f^W [seed (12)]: k (n.d)(n.w) or k d.w
+            if self.terms.winkler_supports and s in WINKLER:
                 k = prm[WINKLER[s][0]]
-                if directions[s] == "normal":
+                if self.winkler_direction[s] == "normal":
                     a += k * ufl.dot(w, n) * ufl.dot(d, n) * r * dsi
                 else:
                     a += k * ufl.dot(w, d) * r * dsi
-        self.winkler = use_winkler
-
-        # ------------------------------------------------------- Dirichlet
-        bcs = []
-        self._bc_dofs = []
-        Wsub0 = W.sub(0)
-        if self.has_axis:
-            facets = ft.indices[ft.values == T.FACET["axis_porous"]]
-            bcs.append(self._zero_bc(Wsub0.sub(0), facets))
-        for name in terms.get("clamped", ()):
-            bcs.append(self._zero_bc(Wsub0, ft.indices[ft.values == _facet_value(name)]))
-        for name, comp in terms.get("roller", ()):
-            bcs.append(self._zero_bc(Wsub0.sub(int(comp)), ft.indices[ft.values == _facet_value(name)]))
-        for name in terms.get("drained", ()):
-            bcs.append(self._zero_bc(W.sub(1), ft.indices[ft.values == _facet_value(name)]))
-        self.bcs = bcs
-        nW = W.dofmap.index_map.size_local
-        bc_dofs = np.unique(np.concatenate([b[1] for b in self._bc_dofs] or
-                                           [np.zeros(0, np.int32)])).astype(np.int32)
-        self.bc_dofs = bc_dofs[bc_dofs < nW]          # owned local rows
-
-        # --------------------------------------------------------- assemble
-        self.A = assemble_matrix(a, [b[0] for b in self._bc_dofs])
+        self.A = assemble_matrix(a, [bc for bc, _ in self._bcs])
         self.R = zero_rows(assemble_matrix(Rform), self.bc_dofs)
         self._b = self.A.createVecRight()
-        # blood inflow: g = Q(t)/V^p in the parenchyma; p row scaled by -dt
+        return Bform
+
+    def _assemble_sources(self):
+        """Right-hand-side shape vectors, each scaled by its amplitude(t) in
+        :meth:`rhs`: the blood inflow g (p row, times -dt) and the ``terms``
+        sources."""
+        c, dt, mesh, dx, ds = self.c, self.dt, self.mesh, self._dx, self._ds
+        r = c.r
+        w, q, _ = ufl.TestFunctions(self.W)
+        # ISF source g = Q^blood(t)/V^p in the parenchyma [seed (7)]
         self.parenchyma_volume = None
         self.g_shape = None
-        if self.use_blood:
+        if self.terms.blood_inflow:
             one = dolfinx.fem.Constant(mesh, PETSc.ScalarType(1.0))
             vol_w = self.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(
                 one * r * dx(T.CELL["parenchyma"]))), op=MPI.SUM)
@@ -337,48 +430,42 @@ class PoroelasticSolver(Subsolver):
             self.g_shape = assemble_vector(
                 -dt / self.parenchyma_volume * q * r * dx(T.CELL["parenchyma"]))
         self.sources = []   # (amplitude(t), Vec)
-        for amp, f in terms.get("body_force", ()):
+        for amp, f in self.terms.body_force:                 # body force f . w
             self.sources.append((amp, assemble_vector(ufl.dot(f, w) * r * dx)))
-        for name, amp, h in terms.get("traction", ()):
+        for name, amp, h in self.terms.traction:             # applied load h . w
             self.sources.append((amp, assemble_vector(ufl.dot(h, w) * r * ds(_facet_value(name)))))
-        for amp, s_ in terms.get("fluid_source", ()):
+        for amp, s_ in self.terms.fluid_source:              # extra g, times -dt
             self.sources.append((amp, assemble_vector(-dt * s_ * q * r * dx)))
-        for name, amp, m in terms.get("boundary_inflow", ()):
+        for name, amp, m in self.terms.boundary_inflow:      # prescribed K grad p . n^p, times -dt
             self.sources.append((amp, assemble_vector(-dt * m * q * r * ds(_facet_value(name)))))
 
-        # --------------------------------------------- coupling blocks on Sigma
-        if self.sigma:
-            sig_facets = np.concatenate([ft.indices[ft.values == T.FACET[s]] for s in self.sigma])
-            dofs_d = dolfinx.fem.locate_dofs_topological(self.V_d, fdim, sig_facets)
-            dofs_p = dolfinx.fem.locate_dofs_topological(self.V_p, fdim, sig_facets)
-            E_d, own_d = _extraction(self.V_d, self.map_d, W, dofs_d)
-            E_p, own_p = _extraction(self.V_p, self.map_p, W, dofs_p)
-            self.E_d = E_d
-            B = zero_rows(assemble_matrix(Bform), self.bc_dofs)
-            self.inputs["fluid_velocity"] = CouplingInput(
-                "fluid_velocity", self.V_d, own_d, B, "m/s")
-            self.outputs["porous_pressure"] = CouplingOutput(
-                "porous_pressure", self.V_p, own_p, E_p, "Pa")
-            O_v = E_d.copy()
-            O_v.scale(1.0 / dt)
-            self._offset_vec = E_d.createVecLeft()
-            self.outputs["porous_velocity"] = CouplingOutput(
-                "porous_velocity", self.V_d, own_d, O_v, "m/s", self._velocity_offset)
-        self._build_quantities(ct, ft)
-        self.pressure_level_free = self._pressure_level_free(ft, storage, alpha)
-        self.timings["assembly"] = time.perf_counter() - t0
+    # ---------------------------------------------------- coupling blocks
+    def _build_coupling_blocks(self, Bform):
+        """On Sigma: input ``fluid_velocity`` (block B), outputs
+        ``porous_pressure`` (O = extraction of p) and ``porous_velocity``
+        (O = extraction of d / dt, offset -d_n/dt)."""
+        if not self.sigma:
+            return
+        ft, W = self.submesh.facet_tags, self.W
+        fdim = self.mesh.topology.dim - 1
+        sig_facets = np.concatenate([ft.indices[ft.values == T.FACET[s]] for s in self.sigma])
+        dofs_d = dolfinx.fem.locate_dofs_topological(self.V_d, fdim, sig_facets)
+        dofs_p = dolfinx.fem.locate_dofs_topological(self.V_p, fdim, sig_facets)
+        E_d, own_d = _extraction(self.V_d, self.map_d, W, dofs_d)
+        E_p, own_p = _extraction(self.V_p, self.map_p, W, dofs_p)
+        self.E_d = E_d
+        B = zero_rows(assemble_matrix(Bform), self.bc_dofs)
+        self.inputs["fluid_velocity"] = CouplingInput(
+            "fluid_velocity", self.V_d, own_d, B, "m/s")
+        self.outputs["porous_pressure"] = CouplingOutput(
+            "porous_pressure", self.V_p, own_p, E_p, "Pa")
+        O_v = E_d.copy()
+        O_v.scale(1.0 / self.dt)
+        self._offset_vec = E_d.createVecLeft()
+        self.outputs["porous_velocity"] = CouplingOutput(
+            "porous_velocity", self.V_d, own_d, O_v, "m/s", self._velocity_offset)
 
-    # ------------------------------------------------------------ helpers
-    def _zero_bc(self, Wsub, facets):
-        Vc, _ = compat.collapse(Wsub)
-        dofs = dolfinx.fem.locate_dofs_topological((Wsub, Vc), self.mesh.topology.dim - 1,
-                                                   np.asarray(facets, dtype=np.int32))
-        zero = dolfinx.fem.Function(Vc)
-        bc = dolfinx.fem.dirichletbc(zero, dofs, Wsub)
-        self._bc_dofs.append((bc, np.asarray(dofs[0], dtype=np.int32)))
-        return bc
-
-    def _pressure_level_free(self, ft, storage, alpha) -> bool:
+    def _pressure_level_free(self) -> bool:
         """Whether A alone is singular: with c = 0 and alpha = 1, shifting p
         and phi by the same constant changes the momentum rows by
         -C int_{boundary minus Sigma} w . n, which vanishes when that boundary
@@ -386,12 +473,14 @@ class PoroelasticSolver(Subsolver):
         not at all. With no drained facet, the pore-pressure level is then
         fixed only by the fluid (the monolithic system is fine, this
         subsolver's own factorisation is not)."""
-        if storage != 0.0 or alpha != 1.0 or self.terms.get("drained"):
+        if self.params["storage_coefficient"] != 0.0 or self.params["biot_coefficient"] != 1.0 \
+                or self.terms.drained:
             return False
+        ft = self.submesh.facet_tags
         fdim = self.mesh.topology.dim - 1
         bnd = dolfinx.mesh.locate_entities_boundary(self.mesh, fdim,
                                                     lambda x: np.full(x.shape[1], True))
-        fixed = [T.FACET[s] for s in self.sigma] + [_facet_value(f) for f in self.terms.get("clamped", ())]
+        fixed = [T.FACET[s] for s in self.sigma] + [_facet_value(f) for f in self.terms.clamped]
         if self.has_axis:
             fixed.append(T.FACET["axis_porous"])
         tagged = ft.indices[np.isin(ft.values, fixed)]
@@ -410,26 +499,21 @@ class PoroelasticSolver(Subsolver):
         return float(self._blood_inflow(t))
 
     def factorize(self):
-        if self._solver is None:
-            if self.pressure_level_free:
-                from subsolvers.linear_solver import LinearSolverError
-                raise LinearSolverError(
-                    f"{self.name}: with storage_coefficient = 0 and biot_coefficient = 1 and "
-                    "no drained facet, the pore-pressure level of the tissue is set only by "
-                    "the fluid (Sigma normal traction = p^p); this subsolver's matrix is "
-                    "singular on its own (MUMPS would return a meaningless pressure level). "
-                    "Use the monolithic solver, a storage coefficient > 0, or a drained facet.")
-            t0 = time.perf_counter()
-            super().factorize()
-            self.timings["factorisation"] = time.perf_counter() - t0
-        return self._solver
+        if self._solver is None and self.pressure_level_free:
+            raise LinearSolverError(
+                f"{self.name}: with storage_coefficient = 0 and biot_coefficient = 1 and "
+                "no drained facet, the pore-pressure level of the tissue is set only by "
+                "the fluid (Sigma normal traction = p^p); this subsolver's matrix is "
+                "singular on its own (MUMPS would return a meaningless pressure level). "
+                "Use the monolithic solver, a storage coefficient > 0, or a drained facet.")
+        return super().factorize()
 
     # ----------------------------------------------------- block protocol
     def rhs(self, t: float):
         """b(t) = R x_n + Q_blood(t) g + sum amp_i(t) s_i, zero at Dirichlet rows."""
         b = self._b
         self.R.mult(compat.petsc_vec(self.previous), b)
-        if self.use_blood:
+        if self.terms.blood_inflow:
             b.axpy(self.blood_inflow(t), self.g_shape)
         for amp, vec in self.sources:
             b.axpy(float(amp(t)), vec)
@@ -437,12 +521,6 @@ class PoroelasticSolver(Subsolver):
             arr = b.getArray()
             arr[self.bc_dofs] = 0.0
         return b
-
-    def solve(self, t: float, inputs: dict | None = None):
-        t0 = time.perf_counter()
-        out = super().solve(t, inputs)
-        self.timings["solve"] = time.perf_counter() - t0
-        return out
 
     def accept_step(self):
         self.previous.x.array[:] = self.solution.x.array
@@ -458,14 +536,12 @@ class PoroelasticSolver(Subsolver):
         return tuple(out)
 
     # --------------------------------------------------------------- QoIs
-    def _build_quantities(self, ct, ft):
-        c, dx, ds, dS = self.c, self._dx, self._ds, self._dS
+    def _build_quantities(self):
+        """Compiled forms of the QoIs (see :meth:`quantities`)."""
+        c, dx, ds, dS, one = self.c, self._dx, self._ds, self._dS, self._one
+        ft = self.submesh.facet_tags
         r = c.r
         d, p, _ = ufl.split(self.solution)
-        DG0 = self.lam.function_space
-        one = dolfinx.fem.Function(DG0)
-        one.x.array[:] = 1.0
-        self._one = one
         self._qforms = {}
         for region in self.regions:
             tag = T.CELL[region]
@@ -483,7 +559,7 @@ class PoroelasticSolver(Subsolver):
         # cross-sections of the tissue given by height (the CNS geometry tags
         # its level cross-sections in the SAS only): sampled means
         positions = dict(self.submesh.extra.get("level_positions", {}) or {})
-        positions.update(self.terms.get("level_positions", {}) or {})
+        positions.update(self.terms.level_positions or {})
         samples = {lv: self._section_samples(float(y)) for lv, y in positions.items()
                    if lv not in self._levels}
         self._samples = {lv: v for lv, v in samples.items() if v is not None}
@@ -553,7 +629,7 @@ class PoroelasticSolver(Subsolver):
         (+x[axial]) displacement over the level's cross-section [m] (r-weighted in
         axisymmetric mode): exact integrals over ``level_<L>`` facets of this
         mesh if tagged, else sampled (64 points; 32 x 32 in 3D) on the plane
-        x[axial] = y_L for the heights in ``terms["level_positions"]`` or
+        x[axial] = y_L for the heights in ``terms.level_positions`` or
         ``submesh.extra["level_positions"]`` ({level: y_L [m]})."""
         p0 = self.params["rest_pressure"]
         q = {}

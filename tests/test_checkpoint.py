@@ -35,7 +35,7 @@ def _pressure(t):
 
 def _dura(n=20, dt=DT, comm=MPI.COMM_WORLD):
     sub = VD.generator_line(VD.DURA_RADIUS, 0.1, n, comm, levels={"C2": 0.03})
-    return DuraSolver(sub, "axisymmetric", P.DEFAULTS, dt, pressure=_pressure)
+    return DuraSolver(sub, "axisymmetric", P.DEFAULTS, dt, terms={"pressure": _pressure})
 
 
 def _saved(solver):

@@ -95,7 +95,7 @@ def test_hoop_strain_sets_compliance():
     error the design notes warn about. Tolerance 1 %: the planar strip's
     boundary layer (ℓ = sqrt(ξk^dμ/k^e) ≈ 15 mm) decays to e^{-20} at mid-length."""
     sub = V.generator_line(V.DURA_RADIUS, V.DURA_LENGTH, 300)
-    s = DuraSolver(sub, "cartesian", P.DEFAULTS, V.STEADY_DT, pressure=lambda t: 100.0)
+    s = DuraSolver(sub, "cartesian", P.DEFAULTS, V.STEADY_DT, terms={"pressure": lambda t: 100.0})
     s.solve(V.STEADY_DT)
     w_planar = s.quantities()["max_radial_displacement"]
     ke = P.epidural_support(P.DEFAULTS)
@@ -138,7 +138,7 @@ def test_free_oscillation_on_foundation():
 @pytest.fixture(scope="module")
 def small():
     sub = V.generator_line(V.DURA_RADIUS, 0.05, 20)
-    s = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.0125, pressure=lambda t: 50.0 * t)
+    s = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.0125, terms={"pressure": lambda t: 50.0 * t})
     yield s
     s.destroy()
 
@@ -227,7 +227,7 @@ def test_terms_and_validation():
         DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"bending": True})
     # pre-traction balances p_0: with pressure p_0 prescribed the membrane stays at rest
     p0 = P.DEFAULTS["rest_pressure"]
-    s = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"pre_traction": True}, pressure=lambda t: p0)
+    s = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"pre_traction": True, "pressure": lambda t: p0})
     s.solve(0.01)
     assert compat.petsc_vec(s.solution).norm() < 1e-14
     s.destroy()
@@ -237,13 +237,13 @@ def test_set_dt_equals_fresh_solver():
     """set_dt recombines A from the stored M, K: same step as a solver built with that dt."""
     sub = V.generator_line(V.DURA_RADIUS, 0.05, 10)
     init = dict(velocity=lambda x: np.vstack((1e-4 * np.sin(60 * x[1]), 0 * x[1])))
-    a = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, pressure=lambda t: 10.0)
+    a = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"pressure": lambda t: 10.0})
     a.set_state(**init)
     a.solve(0.01)
     a.set_dt(0.002)
     a.set_state(**init)
     a.solve(0.002)
-    b = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.002, pressure=lambda t: 10.0)
+    b = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.002, terms={"pressure": lambda t: 10.0})
     b.set_state(**init)
     b.solve(0.002)
     ua, ub = compat.petsc_vec(a.solution), compat.petsc_vec(b.solution)
@@ -290,7 +290,7 @@ def test_mpi_two_processes(tmp_path):
     sub = V.generator_line(V.DURA_RADIUS, 0.1, 40, levels={"C2": 0.03})
     dt = 1.25e-3
     s = DuraSolver(sub, "axisymmetric", P.DEFAULTS, dt,
-                   pressure=lambda t: 100.0 * math.sin(2 * math.pi * t / 0.05))
+                   terms={"pressure": lambda t: 100.0 * math.sin(2 * math.pi * t / 0.05)})
     with h5py.File(ck, "r") as f:
         s.load_checkpoint(f["dura"])
     for k in (2, 3):

@@ -270,7 +270,7 @@ def test_missing_tags():
     sub = V.tagged_box("cartesian", 2, cells=lambda x: np.full(x.shape[1], "spinal_cord"),
                        facets={"porous_outer": lambda x: np.abs(x[1]) < tol})
     s = PoroelasticSolver(sub, "cartesian", DEFAULTS, 0.01, terms={"clamped": ["porous_outer"]})
-    assert not s.use_blood
+    assert s.terms.blood_inflow is False   # no parenchyma: decided off
     with pytest.raises(MissingTagError, match="parenchyma"):
         PoroelasticSolver(sub, "cartesian", DEFAULTS, 0.01,
                           terms={"blood_inflow": True, "clamped": ["porous_outer"]})
@@ -346,7 +346,7 @@ def test_blood_inflow_default():
     """The lead's driver is the default: Q(0.164 s) = 8.414 mL/s (seed)."""
     sub = V.mms_mesh("cartesian", 2)
     s = PoroelasticSolver(sub, "cartesian", DEFAULTS, 0.01, terms={"clamped": ["porous_outer"]})
-    assert s.use_blood
+    assert s.terms.blood_inflow is True    # parenchyma present: decided on
     assert s.blood_inflow(0.164) == pytest.approx(8.414e-6, abs=1e-9)
 
 

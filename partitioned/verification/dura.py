@@ -8,8 +8,7 @@
   ends (:func:`cylinder_closed_form`, derivation there);
 * :func:`oscillation_check` — free normal oscillation on the foundation
   (inertia + k^e only) against the exact backward-Euler recursion and the
-  continuous frequency sqrt(k^e/(ξρ^d));
-* :func:`timing` — assembly/factorisation/back-substitution times.
+  continuous frequency sqrt(k^e/(ξρ^d)).
 
 Meshes are built directly (facet submeshes of DOLFINx rectangles/boxes), the
 way the geometry module cuts Γ^d out of its parent mesh.
@@ -17,7 +16,6 @@ way the geometry module cuts Γ^d out of its parent mesh.
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import ufl
@@ -276,7 +274,7 @@ def pressurised_cylinder(n: int = 600, R: float = DURA_RADIUS, L: float = DURA_L
     from subsolvers.dura import DuraSolver
     params = {**P.DEFAULTS, **(params or {})}
     sub = generator_line(R, L, n, comm, levels=levels)
-    solver = DuraSolver(sub, "axisymmetric", params, STEADY_DT, pressure=lambda t: p)
+    solver = DuraSolver(sub, "axisymmetric", params, STEADY_DT, terms={"pressure": lambda t: p})
     solver.solve(STEADY_DT)
     ref = cylinder_closed_form(params, R, L, p)
     xz = solver._x_nodes[: solver.n_owned, 1]
@@ -311,7 +309,7 @@ def oscillation_check(steps: int = 200, omega_dt: float = 0.1, w0: float = 1e-4,
     omega = math.sqrt(ke / m)
     dt = omega_dt / omega
     sub = generator_line(DURA_RADIUS, 0.01, 4)
-    solver = DuraSolver(sub, "axisymmetric", prm, dt, terms=("inertia", "support"), held=())
+    solver = DuraSolver(sub, "axisymmetric", prm, dt, terms={"membrane": False, "shear": False, "held": ()})
     solver.set_state(displacement=lambda x: np.vstack((np.full(x.shape[1], w0), np.zeros(x.shape[1]))))
     U, D = 0.0, w0
     hist, dev = [], 0.0
@@ -335,51 +333,6 @@ def oscillation_check(steps: int = 200, omega_dt: float = 0.1, w0: float = 1e-4,
             "period_discrete": 2 * math.pi * dt / math.atan(omega_dt), "omega": omega, "dt": dt}
 
 
-# --------------------------------------------------------------- timing
-def timing(mode: str = "axisymmetric", n: int | None = None, repeats: int = 5) -> dict:
-    """Times [s] of one solver set-up on a production-size dura:
-    axisymmetric — the 600 mm generator line with n P2 elements (default
-    2000); cartesian — a square patch of 2 n² triangles (default n = 50,
-    5000 triangles). Reports assembly (forms → A, B, O, shapes), MUMPS
-    factorisation, one rhs build, one checked back-substitution and one
-    full solve() (rhs + coupling input + back-substitution + outputs), means of repeats."""
-    from subsolvers.dura import DuraSolver
-    comm = MPI.COMM_WORLD
-    if mode == "axisymmetric":
-        n = n or 2000
-        sub = generator_line(DURA_RADIUS, DURA_LENGTH, n, comm)
-    else:
-        n = n or 50
-        sub = tilted_square(n, 0.05, comm=comm)
-    DuraSolver(sub, mode, P.DEFAULTS, 0.0125, pressure=lambda t: 1.0).destroy()  # JIT warm-up
-    t0 = time.perf_counter()
-    solver = DuraSolver(sub, mode, P.DEFAULTS, 0.0125, pressure=lambda t: 100.0 * math.sin(t))
-    t1 = time.perf_counter()
-    solver.factorize()
-    t2 = time.perf_counter()
-    for _ in range(repeats):
-        b = solver.rhs(0.1)
-        b.destroy()
-    t3 = time.perf_counter()
-    b = solver.rhs(0.1)
-    x = compat.petsc_vec(solver.solution)
-    for _ in range(repeats):
-        solver._solver.solve(b, x)
-    t4 = time.perf_counter()
-    b.destroy()
-    t5 = time.perf_counter()
-    for _ in range(repeats):
-        solver.solve(0.1)
-    t6 = time.perf_counter()
-    out = {"mode": mode, "n": n, "cells": sub.mesh.topology.index_map(sub.mesh.topology.dim).size_global,
-           "dofs": solver.W.dofmap.index_map.size_global * solver.bs,
-           "assembly": t1 - t0, "factorisation": t2 - t1,
-           "rhs": (t3 - t2) / repeats, "back_substitution": (t4 - t3) / repeats,
-           "solve": (t6 - t5) / repeats}
-    solver.destroy()
-    return out
-
-
 # ------------------------------------------------------------ MPI checks
 def transient_run(path: str | None = None, steps: int = 4, save_at: int = 2, n: int = 100,
                   comm=MPI.COMM_WORLD) -> dict:
@@ -395,7 +348,7 @@ def transient_run(path: str | None = None, steps: int = 4, save_at: int = 2, n: 
     sub = generator_line(DURA_RADIUS, L, n, comm, levels={"C2": 0.03})
 
     def make():
-        return DuraSolver(sub, "axisymmetric", P.DEFAULTS, dt, pressure=pressure)
+        return DuraSolver(sub, "axisymmetric", P.DEFAULTS, dt, terms={"pressure": pressure})
     solver = make()
     history = []
     for k in range(steps):
@@ -466,7 +419,7 @@ def pressurised_cylinder_3d(h: float = 2e-3, R: float = DURA_RADIUS, L: float = 
     within h/2 of z = L/2) and the enclosed-volume change."""
     from subsolvers.dura import DuraSolver
     sub = cylinder_surface(R, L, h, comm)
-    solver = DuraSolver(sub, "cartesian", P.DEFAULTS, STEADY_DT, pressure=lambda t: p)
+    solver = DuraSolver(sub, "cartesian", P.DEFAULTS, STEADY_DT, terms={"pressure": lambda t: p})
     solver.solve(STEADY_DT)
     ref = cylinder_closed_form(P.DEFAULTS, R, L, p)
     x = solver._x_nodes[: solver.n_owned]
