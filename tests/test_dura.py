@@ -23,7 +23,7 @@ from foundation import parameters as P
 from foundation import tags as T
 from partitioned.verification import dura as V
 from subsolvers.base import MissingTagError, SubmeshData
-from subsolvers.dura import DuraSolver
+from subsolvers.dura import DuraSolver, DuraTerms
 
 pytestmark = pytest.mark.fem  # builds meshes and assembles forms
 
@@ -221,16 +221,52 @@ def test_checkpoint_round_trip(tmp_path):
     assert r["history"][-1]["volume_change"] != 0.0
 
 
+def _csr(M):
+    return [a.copy() for a in M.getValuesCSR()]
+
+
 def test_terms_and_validation():
     sub = V.generator_line(V.DURA_RADIUS, 0.05, 10)
-    with pytest.raises(ValueError, match="unknown terms"):
+    with pytest.raises(ValueError, match=r"dura: unknown terms \['bending'\]; "
+                                         r"known: \['inertia', 'membrane', 'shear', 'support', "
+                                         r"'pre_traction', 'held', 'pressure', 'outward_reference'\]"):
         DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"bending": True})
+    # a set of names is no longer a way to configure it: one way, as the others
+    with pytest.raises(TypeError, match="DuraTerms or a mapping"):
+        DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"inertia", "support"})
     # pre-traction balances p_0: with pressure p_0 prescribed the membrane stays at rest
     p0 = P.DEFAULTS["rest_pressure"]
     s = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"pre_traction": True, "pressure": lambda t: p0})
     s.solve(0.01)
     assert compat.petsc_vec(s.solution).norm() < 1e-14
     s.destroy()
+
+
+def test_dataclass_terms_equal_their_mapping():
+    """A DuraTerms and the equivalent mapping build the same solver: the same
+    M, K, A, B bit for bit and the same step (nothing may differ by even one
+    rounding); the switches and the extra data (held ends, pressure) act."""
+    sub = V.generator_line(V.DURA_RADIUS, 0.05, 10)
+    load = lambda t: 40.0 * t  # noqa: E731  [Pa]
+    a = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01,
+                   terms={"shear": False, "held": ["rigid_wall"], "pressure": load})
+    b = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01,
+                   terms=DuraTerms(shear=False, held=("rigid_wall",), pressure=load))
+    assert a.terms.held == b.terms.held == ("rigid_wall",)
+    for M, N in ((a.M, b.M), (a.K, b.K), (a.A, b.A), (a.B, b.B)):
+        for x, y in zip(_csr(M), _csr(N)):
+            assert np.array_equal(x, y)
+    assert len(a.held_rows) == 2           # one held node x 2 components
+    a.solve(0.5)
+    b.solve(0.5)
+    ua, ub = compat.petsc_vec(a.solution), compat.petsc_vec(b.solution)
+    assert np.array_equal(ua.array, ub.array) and ua.norm() > 0
+    # the default (shear on, both ends held) is a different operator
+    c = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"pressure": load})
+    assert len(c.held_rows) == 4
+    assert (c.K.norm() - a.K.norm()) > 1e-6 * c.K.norm()
+    for s in (a, b, c):
+        s.destroy()
 
 
 def test_set_dt_equals_fresh_solver():

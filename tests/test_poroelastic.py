@@ -24,7 +24,7 @@ from foundation import tags as T
 from foundation.parameters import DEFAULTS
 from partitioned.verification import poroelastic as V
 from subsolvers.base import MissingTagError
-from subsolvers.poroelastic import PoroelasticSolver
+from subsolvers.poroelastic import PoroelasticSolver, PoroelasticTerms
 
 pytestmark = pytest.mark.fem  # builds meshes and assembles forms
 
@@ -279,6 +279,39 @@ def test_missing_tags():
     # an axisymmetric mesh touching r = 0 needs axis_porous
     with pytest.raises(MissingTagError, match="axis_porous"):
         PoroelasticSolver(sub, "axisymmetric", DEFAULTS, 0.01, terms={"clamped": ["porous_outer"]})
+
+
+# ---------------------------------------------------------------- terms
+def _csr(M):
+    return [a.copy() for a in M.getValuesCSR()]
+
+
+def test_terms_are_checked_and_a_dataclass_equals_its_mapping():
+    """A typo in a term name is an error naming it and listing the known
+    terms (it used to be ignored silently); a PoroelasticTerms and the
+    equivalent plain mapping (what the builder passes) build the same solver:
+    the same matrices and right-hand side bit for bit (same forms, same
+    assembly: nothing may differ by even one rounding)."""
+    sub = V.mms_mesh("cartesian", 2)
+    with pytest.raises(ValueError, match=r"poroelastic: unknown terms \['clampd'\]; "
+                                         r"known: \[.*'clamped'.*'axial_direction'\]"):
+        PoroelasticSolver(sub, "cartesian", DEFAULTS, 0.01, terms={"clampd": ["porous_outer"]})
+    with pytest.raises(TypeError, match="PoroelasticTerms or a mapping"):
+        PoroelasticSolver(sub, "cartesian", DEFAULTS, 0.01, terms=["clamped"])
+    mapping = {"clamped": ["porous_outer"], "winkler_direction": {"sigma_spinal": "full"},
+               "blood_inflow": True}
+    a = PoroelasticSolver(sub, "cartesian", DEFAULTS, 0.01, terms=mapping)
+    b = PoroelasticSolver(sub, "cartesian", DEFAULTS, 0.01, terms=PoroelasticTerms(
+        clamped=("porous_outer",), winkler_direction={"sigma_spinal": "full"}, blood_inflow=True))
+    c = PoroelasticSolver(sub, "cartesian", DEFAULTS, 0.01, terms={"clamped": ["porous_outer"]})
+    assert a.winkler_direction == b.winkler_direction and a.winkler_direction["sigma_spinal"] == "full"
+    for M, N in ((a.A, b.A), (a.R, b.R), (a.inputs["fluid_velocity"].B, b.inputs["fluid_velocity"].B)):
+        for x, y in zip(_csr(M), _csr(N)):
+            assert np.array_equal(x, y)
+    assert np.array_equal(a.bc_dofs, b.bc_dofs) and a.bc_dofs.size > 0
+    assert np.array_equal(a.rhs(0.3).array, b.rhs(0.3).array)
+    # and the switch is not a no-op: the seed's normal-only spinal support differs
+    assert not all(np.array_equal(x, y) for x, y in zip(_csr(a.A), _csr(c.A)))
 
 
 # ---------------------------------------------------------------- QoIs
