@@ -198,9 +198,9 @@ class DuraSolver(Subsolver):
         held_entities = np.unique(np.concatenate(
             [ftags.find(T.FACET[name]) for name in held] or [np.zeros(0, np.int32)]
         )).astype(np.int32) if held else np.zeros(0, np.int32)
-        held_nodes = dolfinx.fem.locate_dofs_topological(self.W, fdim, held_entities)
-        self.held_nodes = np.asarray(held_nodes, dtype=np.int32)
-        rows = (self.bs * self.held_nodes[:, None] + np.arange(self.bs)[None, :]).ravel()
+        held_nodes = np.asarray(dolfinx.fem.locate_dofs_topological(self.W, fdim, held_entities),
+                                dtype=np.int32)
+        rows = (self.bs * held_nodes[:, None] + np.arange(self.bs)[None, :]).ravel()
         self.held_rows = rows[rows < self.n_owned * self.bs].astype(np.int32)
 
     def _set_constants(self):
@@ -253,8 +253,8 @@ class DuraSolver(Subsolver):
         v = ufl.TestFunction(self.W)
         r = self.c.r
         dx = ufl.dx(domain=self.mesh)
-        self.n_out = ufl.sign(ufl.dot(self.n, self.reference)) * self.n
-        self.pressure_shape = assemble_vector(ufl.dot(self.n_out, v) * r * dx)  # [m^2] per Pa
+        n_out = ufl.sign(ufl.dot(self.n, self.reference)) * self.n
+        self.pressure_shape = assemble_vector(ufl.dot(n_out, v) * r * dx)  # [m^2] per Pa
         e_rad = self.reference / ufl.sqrt(ufl.dot(self.reference, self.reference))
         self.radial_shape = assemble_vector(ufl.dot(e_rad, v) * r * dx)
         one = dolfinx.fem.Constant(self.mesh, PETSc.ScalarType(1.0))

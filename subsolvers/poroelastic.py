@@ -420,15 +420,13 @@ class PoroelasticSolver(Subsolver):
         r = c.r
         w, q, _ = ufl.TestFunctions(self.W)
         # ISF source g = Q^blood(t)/V^p in the parenchyma [seed (7)]
-        self.parenchyma_volume = None
         self.g_shape = None
         if self.terms.blood_inflow:
             one = dolfinx.fem.Constant(mesh, PETSc.ScalarType(1.0))
             vol_w = self.comm.allreduce(dolfinx.fem.assemble_scalar(dolfinx.fem.form(
                 one * r * dx(T.CELL["parenchyma"]))), op=MPI.SUM)
-            self.parenchyma_volume = c.revolution * vol_w          # V^p [m^3]
-            self.g_shape = assemble_vector(
-                -dt / self.parenchyma_volume * q * r * dx(T.CELL["parenchyma"]))
+            volume = c.revolution * vol_w          # V^p [m^3]
+            self.g_shape = assemble_vector(-dt / volume * q * r * dx(T.CELL["parenchyma"]))
         self.sources = []   # (amplitude(t), Vec)
         for amp, f in self.terms.body_force:                 # body force f . w
             self.sources.append((amp, assemble_vector(ufl.dot(f, w) * r * dx)))
