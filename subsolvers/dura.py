@@ -160,6 +160,9 @@ class DuraSolver(Subsolver):
         self.c = Coordinates(mesh, mode)
         self.mode = self.c.mode
         self.gdim = gdim
+        if isinstance(self.terms.held, str):
+            raise TypeError(f"dura: terms.held is a sequence of facet-tag names, "
+                            f"not the string {self.terms.held!r}")
         self.terms = self.terms.replace(
             held=tuple(self.terms.held),
             outward_reference=self.terms.outward_reference or default_reference(self.mode, gdim))

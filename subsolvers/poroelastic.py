@@ -255,6 +255,10 @@ class PoroelasticSolver(Subsolver):
         self.winkler_direction = directions
 
         self.sigma = [s for s in T.SIGMA if tag_present(ft, T.FACET[s])]
+        for key in ("clamped", "drained"):
+            if isinstance(getattr(terms, key), str):
+                raise TypeError(f"poroelastic: terms.{key} is a sequence of facet names, "
+                                f"not the string {getattr(terms, key)!r}")
         names = list(terms.clamped) + list(terms.drained) \
             + [f for f, _ in terms.roller] \
             + [e[0] for e in terms.traction] \

@@ -257,6 +257,8 @@ def test_dataclass_terms_equal_their_mapping():
         for x, y in zip(_csr(M), _csr(N)):
             assert np.array_equal(x, y)
     assert len(a.held_rows) == 2           # one held node x 2 components
+    with pytest.raises(TypeError, match="held is a sequence"):  # not 10 one-letter names
+        DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"held": "rigid_wall"})
     a.solve(0.5)
     b.solve(0.5)
     ua, ub = compat.petsc_vec(a.solution), compat.petsc_vec(b.solution)

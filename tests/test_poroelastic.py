@@ -298,6 +298,8 @@ def test_terms_are_checked_and_a_dataclass_equals_its_mapping():
         PoroelasticSolver(sub, "cartesian", DEFAULTS, 0.01, terms={"clampd": ["porous_outer"]})
     with pytest.raises(TypeError, match="PoroelasticTerms or a mapping"):
         PoroelasticSolver(sub, "cartesian", DEFAULTS, 0.01, terms=["clamped"])
+    with pytest.raises(TypeError, match="clamped is a sequence"):
+        PoroelasticSolver(sub, "cartesian", DEFAULTS, 0.01, terms={"clamped": "porous_outer"})
     mapping = {"clamped": ["porous_outer"], "winkler_direction": {"sigma_spinal": "full"},
                "blood_inflow": True}
     a = PoroelasticSolver(sub, "cartesian", DEFAULTS, 0.01, terms=mapping)
