@@ -40,8 +40,5 @@ class Reducer:
         """Element-wise global maximum of an int array (used for flags)."""
         return self._allreduce(local, np.int64, _MPI.MAX)
 
-    def dot(self, a, b) -> float:
-        return float(self.sum(np.array([np.dot(a, b)]))[0])
-
     def norm(self, a) -> float:
         return float(np.sqrt(self.sum(np.array([np.dot(a, a)]))[0]))

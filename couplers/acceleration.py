@@ -401,8 +401,7 @@ class BaseQNAcceleration(Acceleration):
         self._serial = 0            # creation counter (age of a column)
         self._qr = None
         self._prev_r = self._prev_xt = None
-        self.total_filtered = 0
-        self.total_dropped = 0
+        self.total_filtered = 0     # columns the filter deleted, whole run
         self._it_filtered = 0
         self._it_dropped = 0
         self._last_used = 0
@@ -415,10 +414,11 @@ class BaseQNAcceleration(Acceleration):
         self._cols = _Columns(layout.size, limit=self.max_columns + 1)
 
     # ----------------------------------------------------------- columns
-    def _delete(self, i, counter):
+    def _filter_out(self, i):
+        """Delete column i (filtered: counted as ``qn_filtered``)."""
         self._qr.delete(i)
         self._cols.remove(i)
-        setattr(self, counter, getattr(self, counter) + 1)
+        self._it_filtered += 1
 
     def _rebuild(self):
         """Factorise the stored columns newest-first, dropping the dependent ones."""
@@ -440,7 +440,7 @@ class BaseQNAcceleration(Acceleration):
         thr = HARD_DEPENDENCE if self.filter == "none" else self.filter_threshold
         k = self._qr.first_dependent(thr, 1, mode)
         while k is not None:
-            self._delete(k, "_it_filtered")
+            self._filter_out(k)
             k = self._qr.first_dependent(thr, k, mode)
 
     def _insert_newest(self):
@@ -457,11 +457,6 @@ class BaseQNAcceleration(Acceleration):
             self._qr.pop_back()
             self._cols.pop_back()
             self._it_dropped += 1
-
-    @property
-    def columns(self) -> int:
-        """Number of columns currently in the model."""
-        return len(self._cols)
 
     # -------------------------------------------------------- life cycle
     def begin_step(self):
@@ -490,7 +485,6 @@ class BaseQNAcceleration(Acceleration):
             self._insert_newest()
         self._drop_oldest()
         self.total_filtered += self._it_filtered
-        self.total_dropped += self._it_dropped
         self._prev_r, self._prev_xt = r.copy(), xt.copy()
         self._last_used = 0
         self._last_omega = math.nan
@@ -523,7 +517,7 @@ class BaseQNAcceleration(Acceleration):
     def state_dict(self):
         d = super().state_dict()
         d.update(cols=self._cols.state(), serial=self._serial,
-                 total_filtered=self.total_filtered, total_dropped=self.total_dropped)
+                 total_filtered=self.total_filtered)
         if self.scaling == "frozen":  # the factors themselves: rebuilding rounds differently
             d.update(Q=self._qr.Q.copy(), R=self._qr.R.copy())
         return d
@@ -533,7 +527,6 @@ class BaseQNAcceleration(Acceleration):
         self._cols = _Columns.from_state(d["cols"], self.layout.size, self.max_columns + 1)
         self._serial = int(d["serial"])
         self.total_filtered = int(d["total_filtered"])
-        self.total_dropped = int(d["total_dropped"])
         if "Q" in d:   # frozen scaling: the model continues as it was
             self._qr.set_factors(d["Q"], d["R"])
         else:          # rebuilt at the next step's first iteration (new scales)
@@ -625,16 +618,19 @@ class IQNIMVJ(BaseQNAcceleration):
             out += Wt @ self.reducer.sum(Z @ y)
         return out
 
+    def _has_jacobian(self) -> bool:
+        """Whether a past step has left an inverse Jacobian."""
+        return self._J is not None or bool(self._chunks)
+
     def _has_model(self):
-        return super()._has_model() or self._J is not None or bool(self._chunks)
+        return super()._has_model() or self._has_jacobian()
 
     def qn_update(self, x, xt, r):
-        jac = self._J is not None or bool(self._chunks)
         if len(self._cols) == 0:
             return xt - self._apply_jacobian(r)
         c = self._least_squares(r)
         xn = xt + self._cols.times("W", c)
-        if jac:
+        if self._has_jacobian():
             xn -= self._apply_jacobian(r + self._cols.times("V", c))
         return xn
 
@@ -644,8 +640,7 @@ class IQNIMVJ(BaseQNAcceleration):
         # Z = R^-1 Q^T D: (D V)^+ D, local columns
         Z = self._qr.solve((self._qr.Q * self._inv_scale[:, None]).T)
         W = self._cols.matrix("W")
-        has_jac = self._J is not None or bool(self._chunks)
-        Wt = W - self._apply_jacobian(self._cols.matrix("V")) if has_jac else W
+        Wt = W - self._apply_jacobian(self._cols.matrix("V")) if self._has_jacobian() else W
         if self.restart == "none":
             if self._J is None:
                 self._J = np.zeros((self.layout.size, self._total))

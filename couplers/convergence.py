@@ -74,7 +74,9 @@ class Convergence:
     every coupled field is, and at least ``min_iterations`` iterations ran.
 
     ``relative`` / ``absolute`` are a number for all fields or a dict
-    ``{field: value}`` (key ``"*"`` gives a default).
+    ``{field: value}`` (key ``"*"`` gives a default).  Every setting is a
+    required keyword: the defaults live in the config schema (``[solver]``
+    of ``partitioned/config.py``), which the time loop passes on.
 
     At ``max_iterations`` without convergence, ``on_max_iterations="error"``
     raises :class:`CouplingNotConverged`; ``"warn"`` logs a warning (logger
@@ -97,8 +99,8 @@ class Convergence:
     by overflowing to Inf.
     """
 
-    def __init__(self, relative=1e-6, absolute=0.0, min_iterations=1, max_iterations=50,
-                 on_max_iterations="error", divergence_factor=1e6, divergence_window=10):
+    def __init__(self, *, relative, absolute, min_iterations, max_iterations,
+                 on_max_iterations, divergence_factor, divergence_window):
         if on_max_iterations not in ("error", "warn"):
             raise ValueError(f"on_max_iterations must be 'error' or 'warn', "
                              f"not {on_max_iterations!r}")
@@ -115,6 +117,7 @@ class Convergence:
         self.on_max_iterations = on_max_iterations
         self.divergence_factor = float(divergence_factor)
         self.divergence_window = int(divergence_window)
+        self._first = {}     # field -> first residual norm of the step above its floor
         self._growth = {}    # field -> consecutive growing iterations beyond the bound
         self._last = {}      # field -> residual norm of the previous iteration
         self._rel = None
@@ -143,24 +146,44 @@ class Convergence:
         """``{field: max(relative_f * ||x̃_f||, absolute_f)}``."""
         return {f: max(self._rel[f] * n, self._abs[f]) for f, n in xt_norms.items()}
 
-    def field_converged(self, r_norms, xt_norms) -> dict:
+    def converged(self, r_norms, xt_norms, iterations: int) -> bool:
+        """Whether the step is converged after ``iterations`` iterations:
+        every field below its threshold and at least ``min_iterations`` done."""
         th = self.thresholds(xt_norms)
-        return {f: bool(r_norms[f] <= th[f]) for f in r_norms}
+        return all(r_norms[f] <= th[f] for f in r_norms) and iterations >= self.min_iterations
 
     def begin_step(self):
         """Forget the divergence history (call at the start of every step)."""
+        self._first = {}
         self._growth = {}
         self._last = {}
 
-    def diverged_field(self, r_norms, first_norms):
-        """First field whose residual is non-finite, or has grown beyond the
-        bound in ``divergence_window`` consecutive calls of this step; else None."""
+    def divergence(self, r_norms, step: int, iteration: int):
+        """A :class:`CouplingDiverged` if a field's residual is non-finite, or
+        has grown beyond the bound in ``divergence_window`` consecutive
+        iterations of this step; else None. Call once per iteration."""
+        field = self._diverged_field(r_norms)
+        if field is None:
+            return None
+        return CouplingDiverged(
+            f"coupling diverged in step {step}, iteration {iteration}: residual of field "
+            f"{field!r} is {r_norms[field]:.3e} (first significant residual of the step "
+            f"{self._first[field]:.3e}, bound factor {self.divergence_factor:g}; grown in "
+            f"each of the last {self.divergence_window} iterations)",
+            step=step, iteration=iteration, field=field, residuals=r_norms)
+
+    def _diverged_field(self, r_norms):
+        # reference of the bound: each field's first residual above its
+        # absolute floor (a field fed only by others starts at 0)
+        for f, r in r_norms.items():
+            if self._first.get(f, 0.0) <= self._abs[f]:
+                self._first[f] = r
         for f, r in r_norms.items():
             if not math.isfinite(r):
                 return f
             # the absolute floor keeps a field that starts at round-off (e.g.
             # a Darcy velocity of 1e-18 m/s) from tripping the bound on noise
-            base = max(first_norms[f], self._abs[f])
+            base = max(self._first[f], self._abs[f])
             growing = (base > 0 and r > self.divergence_factor * base
                        and r > self._last.get(f, math.inf))
             self._growth[f] = self._growth.get(f, 0) + 1 if growing else 0

@@ -129,6 +129,27 @@ def assemble_jacobian(scheme, scale, block_size: int = 400):
     return J
 
 
+def _gmres_solver(A, comm, atol, maxit):
+    """Unrestarted, unpreconditioned GMRES on ``A`` to the absolute residual
+    ``atol`` (no relative test) in at most ``maxit`` iterations."""
+    from petsc4py import PETSc
+    ksp = PETSc.KSP().create(comm)
+    ksp.setOperators(A)
+    ksp.setType("gmres")
+    # classical Gram-Schmidt with refinement: the Krylov basis of an operator
+    # with cond ~ 1e6 (the default cns) loses orthogonality otherwise
+    opts = PETSc.Options()
+    key = "interface_newton_ksp_gmres_cgs_refinement_type"
+    opts[key] = "refine_always"
+    ksp.setOptionsPrefix("interface_newton_")
+    ksp.setFromOptions()
+    opts.delValue(key)
+    ksp.setGMRESRestart(maxit)
+    ksp.getPC().setType("none")
+    ksp.setTolerances(rtol=1e-300, atol=atol, divtol=1e300, max_it=maxit)
+    return ksp
+
+
 class InterfaceNewton(Acceleration):
     """Newton's method on ``H(x) - x = 0`` with the exact interface Jacobian.
 
@@ -142,12 +163,14 @@ class InterfaceNewton(Acceleration):
     gmres_max_iterations: Krylov iterations per update (no restart: GMRES
         is then the minimal-residual method over the whole space).
     max_recycled: cap on the recycled pairs of the matrix-free variant.
+
+    No defaults here: they live in the config schema
+    (``ACCELERATION_SCHEMA["interface-newton"]`` in ``partitioned/config.py``).
     """
 
     type_name = "interface-newton"
 
-    def __init__(self, jacobian="assembled", block_size=400, gmres_rtol=1e-14,
-                 gmres_max_iterations=3000, max_recycled=4000):
+    def __init__(self, *, jacobian, block_size, gmres_rtol, gmres_max_iterations, max_recycled):
         super().__init__(scaling="none")
         if jacobian not in JACOBIANS:
             raise ValueError(f"jacobian must be one of {JACOBIANS}, not {jacobian!r}")
@@ -165,7 +188,6 @@ class InterfaceNewton(Acceleration):
         self._stores = {}         # matrix-free: key -> {"Z", "Q"} (scaled, local rows)
         self.step_setup_time = 0.0
         self.setup_time = 0.0     # whole run
-        self.gmres_iterations = 0  # whole run (matrix-free)
         self._last_used = 0
         self._last_dropped = 0
         self._rowdist = None
@@ -192,15 +214,6 @@ class InterfaceNewton(Acceleration):
             self._rowdist = RowDistribution(self.reducer, self.layout.size)
         return self._rowdist
 
-    def _gather(self, a):
-        return self._rows.gather(a)
-
-    def _scatter(self, a):
-        return self._rows.scatter(a)
-
-    def _bcast(self, obj):
-        return self._rows.bcast(obj)
-
     # ----------------------------------------------------------- scaling
     def _balance(self):
         """Per-field scales that balance the field blocks of J (module docstring)."""
@@ -225,17 +238,22 @@ class InterfaceNewton(Acceleration):
 
     # ------------------------------------------------------------ update
     def update(self):
-        if self._scale is None:
+        """Newton's update ``x + δ`` with ``(I - J) δ = r`` for the linear piece
+        that applies at the last iterate."""
+        if self._scale is None:    # the first update of the run
             t0 = _time.perf_counter()
             self._balance()
-            self.step_setup_time += _time.perf_counter() - t0
-            self.setup_time += _time.perf_counter() - t0
+            self._add_setup_time(_time.perf_counter() - t0)
         key = self.scheme.linearization_key()
         if self.jacobian == "assembled":
             delta = self._assembled_delta(key)
         else:
             delta = self._matrix_free_delta(key)
         return self._x + delta
+
+    def _add_setup_time(self, seconds):
+        self.step_setup_time += seconds
+        self.setup_time += seconds
 
     # ---------------------------------------------------------- assembled
     def _build_jacobian(self, key):
@@ -252,25 +270,24 @@ class InterfaceNewton(Acceleration):
             bad = not np.all(np.isfinite(lu[0][np.diag_indices(N)]))
         else:
             bad = None
-        if self._bcast(bad):
+        if self._rows.bcast(bad):
             raise FloatingPointError("interface-newton: I - J has non-finite LU factors")
         self._factors[key] = lu
         dt = _time.perf_counter() - t0
-        dt = dt if self._rows.comm is None else self._rows.comm.allreduce(dt, op=_max())
-        self.step_setup_time += dt
-        self.setup_time += dt
+        self._add_setup_time(dt if self._rows.comm is None
+                             else self._rows.comm.allreduce(dt, op=_max()))
 
     def _assembled_delta(self, key):
         if key not in self._factors:
             self._build_jacobian(key)
         lu, scale = self._factors[key], self._scale
-        rhat = self._gather(self._r / scale)
+        rhat = self._rows.gather(self._r / scale)
         d = None
         if lu is not None:
             from scipy.linalg import lu_solve
             d = lu_solve(lu, rhat, check_finite=False)
         self._last_used = self._rows.total
-        return self._scatter(d) * scale
+        return self._rows.scatter(d) * scale
 
     # -------------------------------------------------------- matrix-free
     def _store(self, key):
@@ -297,7 +314,7 @@ class InterfaceNewton(Acceleration):
             AZ = AZ - Q @ H
             Z = Z - st["Z"] @ H
         from scipy.linalg import qr, solve_triangular
-        g = self._gather(AZ)
+        g = self._rows.gather(AZ)
         info = None
         if g is not None:
             _, R, perm = qr(g, mode="economic", pivoting=True, check_finite=False)
@@ -306,7 +323,7 @@ class InterfaceNewton(Acceleration):
             k = int(np.sum(d > 1e-10 * d[0])) if d.size and d[0] > 0 else 0
             k = min(k, room)
             info = (R[:k, :k], perm[:k])
-        R, perm = self._bcast(info)
+        R, perm = self._rows.bcast(info)
         k = len(perm)
         if k:
             Qn = solve_triangular(R.T, AZ[:, perm].T, lower=True, check_finite=False).T
@@ -388,28 +405,13 @@ class InterfaceNewton(Acceleration):
 
         A = PETSc.Mat().createPython(((n, N), (n, N)), Deflated(), comm=comm)
         A.setUp()
-        ksp = PETSc.KSP().create(comm)
-        ksp.setOperators(A)
-        ksp.setType("gmres")
-        # classical Gram-Schmidt with refinement: the Krylov basis of an operator
-        # with cond ~ 1e6 (the default cns) loses orthogonality otherwise
-        opts = PETSc.Options()
-        key = "interface_newton_ksp_gmres_cgs_refinement_type"
-        opts[key] = "refine_always"
-        ksp.setOptionsPrefix("interface_newton_")
-        ksp.setFromOptions()
-        opts.delValue(key)
         # at most N products: beyond that GMRES only circles in round-off
-        maxit = min(self.gmres_max_iterations, N - st["Q"].shape[1] + 1)
-        ksp.setGMRESRestart(maxit)
-        ksp.getPC().setType("none")
-        ksp.setTolerances(rtol=1e-300, atol=atol, divtol=1e300, max_it=maxit)
+        ksp = _gmres_solver(A, comm, atol, min(self.gmres_max_iterations, N - Q.shape[1] + 1))
         bv = PETSc.Vec().createMPI((n, N), comm=comm)
         bv.setArray(b)
         xv = bv.duplicate()
         xv.set(0.0)
         ksp.solve(bv, xv)
-        self.gmres_iterations += ksp.getIterationNumber()
         e = xv.getArray(readonly=True).copy()
         for o in (ksp, A, bv, xv):
             o.destroy()
@@ -425,7 +427,7 @@ class InterfaceNewton(Acceleration):
     def state_dict(self):
         d = super().state_dict()
         d.update(jacobian=self.jacobian, setup_time=self.setup_time,
-                 gmres_iterations=self.gmres_iterations, field_scales=self.field_scales)
+                 field_scales=self.field_scales)
         if self.jacobian == "matrix-free":
             d["stores"] = [(k, {n: a.copy() for n, a in st.items()}) for k, st in self._stores.items()]
         return d
@@ -436,7 +438,6 @@ class InterfaceNewton(Acceleration):
             raise ValueError(f"state of an interface-newton with jacobian {d.get('jacobian')!r} "
                              f"loaded into one with {self.jacobian!r}")
         self.setup_time = float(d.get("setup_time", 0.0))
-        self.gmres_iterations = int(d.get("gmres_iterations", 0))
         self.field_scales = d.get("field_scales")
         self._scale = None if self.field_scales is None else self.layout.expand(self.field_scales)
         self._factors = {}   # rebuilt at the next update

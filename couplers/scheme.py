@@ -11,8 +11,9 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ._comm import Reducer, default_comm
-from .acceleration import Acceleration, ConstantRelaxation
-from .convergence import Convergence, CouplingDiverged, CouplingNotConverged
+from .acceleration import Acceleration
+from .convergence import (Convergence, CouplingDiverged, CouplingError,
+                          CouplingNotConverged)
 from .layout import FieldLayout
 from .log import IterationLog
 from .participant import Participant
@@ -60,7 +61,6 @@ class StepReport:
     qn_dropped: list = field(default_factory=list)
     omega: list = field(default_factory=list)
     wall_time: dict = field(default_factory=dict)
-    wall_time_iterations: list = field(default_factory=list)
     linear_columns: int = 0
     linear_time: float = 0.0
     setup_time: float = 0.0
@@ -72,6 +72,23 @@ class StepReport:
     @property
     def total_dropped(self) -> int:
         return int(sum(self.qn_dropped))
+
+
+@dataclass
+class _Iteration:
+    """One coupling iteration ``k``: the iterate ``x``, every field after the
+    participants' sweep (``data``), the coupled part of it ``x̃`` and
+    ``r = x̃ - x``, their global norms per field, and the seconds per participant."""
+
+    k: int
+    x: np.ndarray
+    data: dict
+    xt: np.ndarray
+    r: np.ndarray
+    residual: dict
+    value: dict
+    wall: dict
+    row: dict = field(default_factory=dict)   # its line of the iteration log
 
 
 class CouplingScheme:
@@ -93,11 +110,11 @@ class CouplingScheme:
         ``"parallel"`` (Jacobi): all participants run on the previous
         iterate; the coupled vector is every written field.
     acceleration:
-        An :class:`~couplers.acceleration.Acceleration` (default: constant
-        relaxation with ω = 1).  The scheme binds it; do not share one
-        instance between schemes.
+        An :class:`~couplers.acceleration.Acceleration`.  The scheme binds
+        it; do not share one instance between schemes.
     convergence:
-        A :class:`Convergence` (default ``Convergence()``).
+        A :class:`Convergence` (copied: one scheme's divergence history
+        never reaches another's).
     comm:
         mpi4py communicator over which the fields' entries are distributed
         (each rank passes and receives its owned entries); ``None`` means
@@ -113,20 +130,17 @@ class CouplingScheme:
     extrapolation:
         0 (default): each step starts from the last step's converged
         values; 1: linear extrapolation ``2 x_n - x_{n-1}`` of them.
+
+    ``kind``, ``acceleration`` and ``convergence`` have no defaults: the
+    config schema (``[solver]``) is where they live.
     """
 
-    def __init__(self, participants: Sequence[Participant], kind="serial",
-                 acceleration: Optional[Acceleration] = None,
-                 convergence: Optional[Convergence] = None, comm=None,
+    def __init__(self, participants: Sequence[Participant], *, kind: str,
+                 acceleration: Acceleration, convergence: Convergence, comm=None,
                  log: Optional[IterationLog] = None, initial=None, order=None,
                  extrapolation=0):
         self.participants = list(participants)
-        if len(self.participants) < 2:
-            raise ValueError("a coupling scheme needs at least two participants")
-        names = [p.name for p in self.participants]
-        if len(set(names)) != len(names):
-            raise ValueError(f"participant names are not unique: {names}")
-        self._by_name = {p.name: p for p in self.participants}
+        self._by_name = self._index_participants()
         if kind not in ("serial", "parallel"):
             raise ValueError(f"kind must be 'serial' or 'parallel', not {kind!r}")
         self.kind = kind
@@ -135,47 +149,82 @@ class CouplingScheme:
         self.extrapolation = extrapolation
         self.comm = default_comm() if comm is None else comm
         self.reducer = Reducer(self.comm)
-
-        self.writer_of = {}
-        for p in self.participants:
-            for f in p.writes:
-                if f in self.writer_of:
-                    raise ValueError(f"field {f!r} is written by both "
-                                     f"{self.writer_of[f]!r} and {p.name!r}")
-                self.writer_of[f] = p.name
-
-        if kind == "serial":
-            if order is None:
-                order = [[names[0]], names[1:]]
-            self.order = [[self._participant(n).name for n in g] for g in order if g]
-            flat = [n for g in self.order for n in g]
-            if sorted(flat) != sorted(names):
-                raise ValueError(f"order {order} must name every participant exactly once")
-            coupled = []
-            for n in self.order[0]:
-                for f in self._by_name[n].reads:
-                    if f in self.writer_of and f not in coupled:
-                        coupled.append(f)
-            if not coupled:
-                raise ValueError(f"the first group {self.order[0]} reads no field that "
-                                 f"another participant writes: nothing to couple")
-        else:
-            if order is not None:
-                raise ValueError("order applies to serial schemes only")
-            self.order = [names]
-            coupled = [f for p in self.participants for f in p.writes]
-        self.coupled_fields = coupled
-
-        initial = dict(initial or {})
+        self.writer_of = self._writers()
+        self.order, self.coupled_fields = self._groups_and_coupled_fields(order)
         read_only = sorted({f for p in self.participants for f in p.reads
                             if f not in self.writer_of})
-        missing = [f for f in list(coupled) + read_only if f not in initial]
+        self._values = self._initial_values(dict(initial or {}), read_only)
+        coupled = self.coupled_fields
+        self.layout = FieldLayout(coupled, {f: self._values[f].shape for f in coupled})
+
+        self.convergence = _copy.copy(convergence).bind(
+            coupled, known=list(self.writer_of) + read_only)
+        self.acceleration = acceleration
+        acceleration.bind(self.layout, self.reducer, self.convergence)
+        attach = getattr(acceleration, "attach_scheme", None)
+        if attach is not None:   # an acceleration that uses the participants' linear parts
+            attach(self)
+        self.current_data = None        # every field at the last evaluated iterate
+        self._linear_columns = 0
+        self._linear_time = 0.0
+        self.log = log
+        if log is not None:
+            log.open(coupled, list(self._by_name), rank=self.reducer.rank)
+        self._previous_x = None   # converged values of the step before (extrapolation)
+        self.steps_done = 0
+
+    # ------------------------------------------------------ construction
+    def _index_participants(self) -> dict:
+        if len(self.participants) < 2:
+            raise ValueError("a coupling scheme needs at least two participants")
+        names = [p.name for p in self.participants]
+        if len(set(names)) != len(names):
+            raise ValueError(f"participant names are not unique: {names}")
+        return {p.name: p for p in self.participants}
+
+    def _writers(self) -> dict:
+        """``{field: name of the participant writing it}`` (exactly one each)."""
+        writer_of = {}
+        for p in self.participants:
+            for f in p.writes:
+                if f in writer_of:
+                    raise ValueError(f"field {f!r} is written by both "
+                                     f"{writer_of[f]!r} and {p.name!r}")
+                writer_of[f] = p.name
+        return writer_of
+
+    def _groups_and_coupled_fields(self, order):
+        """The participants' groups in evaluation order, and the coupled
+        fields: serial, those the first group reads from the others;
+        parallel, every written field."""
+        names = list(self._by_name)
+        if self.kind == "parallel":
+            if order is not None:
+                raise ValueError("order applies to serial schemes only")
+            return [names], [f for p in self.participants for f in p.writes]
+        if order is None:
+            order = [[names[0]], names[1:]]
+        groups = [[self._participant(n).name for n in g] for g in order if g]
+        if sorted(n for g in groups for n in g) != sorted(names):
+            raise ValueError(f"order {order} must name every participant exactly once")
+        coupled = []
+        for n in groups[0]:
+            for f in self._by_name[n].reads:
+                if f in self.writer_of and f not in coupled:
+                    coupled.append(f)
+        if not coupled:
+            raise ValueError(f"the first group {groups[0]} reads no field that "
+                             f"another participant writes: nothing to couple")
+        return groups, coupled
+
+    def _initial_values(self, initial, read_only) -> dict:
+        missing = [f for f in list(self.coupled_fields) + read_only if f not in initial]
         if missing:
             raise ValueError(f"initial values missing for field(s) {missing}")
-        if kind == "serial":
+        if self.kind == "serial":
             # a later group reading a field written in its own or a later
             # group sees the previous iteration's value: it needs a start value
-            available = set(initial) | set(coupled)
+            available = set(initial) | set(self.coupled_fields)
             for g in self.order:
                 for n in g:
                     for f in self._by_name[n].reads:
@@ -184,24 +233,7 @@ class CouplingScheme:
                                 f"participant {n!r} reads {f!r} before it is written in "
                                 f"an iteration; give it an initial value or reorder")
                 available |= {f for n in g for f in self._by_name[n].writes}
-        self._values = {f: np.array(v, dtype=np.float64) for f, v in initial.items()}
-        self.layout = FieldLayout(coupled, {f: self._values[f].shape for f in coupled})
-
-        self.convergence = _copy.copy(convergence or Convergence()).bind(
-            coupled, known=list(self.writer_of) + read_only)
-        self.acceleration = acceleration if acceleration is not None else ConstantRelaxation(1.0)
-        self.acceleration.bind(self.layout, self.reducer, self.convergence)
-        attach = getattr(self.acceleration, "attach_scheme", None)
-        if attach is not None:   # an acceleration that uses the participants' linear parts
-            attach(self)
-        self.current_data = None        # every field at the last evaluated iterate
-        self._linear_columns = 0
-        self._linear_time = 0.0
-        self.log = log
-        if log is not None:
-            log.open(coupled, names, rank=self.reducer.rank)
-        self._previous_x = None   # converged values of the step before (extrapolation)
-        self.steps_done = 0
+        return {f: np.array(v, dtype=np.float64) for f, v in initial.items()}
 
     def _participant(self, name):
         if name not in self._by_name:
@@ -214,6 +246,16 @@ class CouplingScheme:
         """The current interface data ``{field: array}`` (after a step: the
         data as written by the participants in its last iteration)."""
         return self._values
+
+    def _through_groups(self, data: dict, run) -> dict:
+        """``data`` updated by ``run(participant, data)`` group after group:
+        the sweep's data flow (a group sees what the groups before it wrote)."""
+        for group in self.order:
+            outs = {}
+            for name in group:
+                outs.update(run(self._by_name[name], data))
+            data.update(outs)
+        return data
 
     # ------------------------------------------------------- linear part
     @property
@@ -234,18 +276,13 @@ class CouplingScheme:
         if V.ndim == 1:
             V = V[:, None]
         lay = self.layout
-        at = self.current_data if at is None else at
-        at = at if at is not None else self._values
+        at = self._linearisation_point(at)
         t0 = _time.perf_counter()
         m = V.shape[1]
         data = {f: np.zeros((np.asarray(v).size, m)) for f, v in self._values.items()}
         for f in lay.fields:
             data[f] = V[lay.slices[f]]
-        for group in self.order:
-            outs = {}
-            for name in group:
-                outs.update(self._by_name[name].apply_homogeneous(data, at))
-            data.update(outs)
+        data = self._through_groups(data, lambda p, d: p.apply_homogeneous(d, at))
         out = np.empty((lay.size, m))
         for f in lay.fields:
             out[lay.slices[f]] = data[f]
@@ -256,13 +293,85 @@ class CouplingScheme:
     def linearization_key(self, at: Optional[dict] = None) -> tuple:
         """Which linear piece of every participant applies at ``at``
         (default: the last evaluated iterate); () for linear participants."""
-        at = self.current_data if at is None else at
-        at = at if at is not None else self._values
+        at = self._linearisation_point(at)
         return tuple((p.name, p.linearization_key(at)) for p in self.participants
                      if p.linearization_key is not None)
 
-    # ------------------------------------------------------------- running
+    def _linearisation_point(self, at):
+        if at is not None:
+            return at
+        return self.current_data if self.current_data is not None else self._values
+
+    # ----------------------------------------------------------- the step
+    def solve_step(self, step: int, time: float) -> StepReport:
+        """Run the coupling iterations of one step (time window).
+
+        Returns a :class:`StepReport`; raises :class:`CouplingDiverged` or
+        (``on_max_iterations="error"``) :class:`CouplingNotConverged`.  Log
+        rows of the iterations done so far are on disk when it raises.
+        After a raise :attr:`values` still hold the previous step's data, but
+        the acceleration has seen the failed iterations: to retry the step
+        (e.g. with a smaller time step) load a :meth:`state_dict` taken
+        before it.
+        """
+        conv, acc = self.convergence, self.acceleration
+        report = self._begin_step(step, time)
+        x_n = self.layout.pack(self._values)      # the last step's converged values
+        x = self._predict(x_n)
+        try:
+            for k in range(conv.max_iterations):
+                it = self._sweep(x, step, k)         # every participant once
+                self._record(report, it)
+                self._check_divergence(report, it, step)
+                self.current_data = it.data
+                acc.observe(it.x, it.xt, it.r)
+                converged = conv.converged(it.residual, it.value, k + 1)
+                if converged or k + 1 == conv.max_iterations:
+                    self._log_iteration(report, it, self._info_no_update())
+                    self._end_iterations(report, it, converged)
+                    break
+                x = acc.update()                     # accelerate: the next iterate
+                self._log_iteration(report, it, acc.info())
+        except CouplingError as exc:
+            self._close_failed_step(report, exc)
+            raise
+        self._accept(report, it.data, x_n)
+        return report
+
+    def _begin_step(self, step, time) -> StepReport:
+        for p in self.participants:
+            if p.on_step_begin is not None:
+                p.on_step_begin(step, time)
+        self._linear_columns, self._linear_time = 0, 0.0
+        self.acceleration.begin_step()
+        self.convergence.begin_step()
+        fields = self.layout.fields
+        return StepReport(step=step, time=time, residuals={f: [] for f in fields},
+                          relative_residuals={f: [] for f in fields},
+                          wall_time={n: 0.0 for n in self._by_name})
+
+    def _predict(self, x_n):
+        """The step's first iterate: the last step's values, or their linear
+        extrapolation."""
+        if self.extrapolation == 1 and self._previous_x is not None:
+            return 2.0 * x_n - self._previous_x
+        return x_n.copy()
+
+    def _sweep(self, x, step, k) -> _Iteration:
+        """Evaluate the participants at the iterate ``x`` (group after group)."""
+        wall = {n: 0.0 for n in self._by_name}
+        data = dict(self._values)
+        data.update(self.layout.unpack(x))
+        data = self._through_groups(
+            data, lambda p, d: self._run(p, {f: _readonly(a) for f, a in d.items()},
+                                         step, k, wall))
+        xt = self.layout.pack(data)
+        r = xt - x
+        nr, nxt = self.layout.field_norms_many([r, xt], self.reducer)
+        return _Iteration(k=k, x=x, data=data, xt=xt, r=r, residual=nr, value=nxt, wall=wall)
+
     def _run(self, p: Participant, data, step, iteration, wall):
+        """One participant's solve, timed, its output checked for NaN/Inf and size."""
         t0 = _time.perf_counter()
         out = p(data)
         wall[p.name] = wall.get(p.name, 0.0) + _time.perf_counter() - t0
@@ -280,127 +389,59 @@ class CouplingScheme:
                                  f"entries of {f!r}, expected {self.layout.sizes[f]}")
         return out
 
-    def _evaluate(self, x, step, iteration, wall):
-        data = dict(self._values)
-        data.update(self.layout.unpack(x))
-        for group in self.order:
-            outs = {}
-            view = {f: _readonly(a) for f, a in data.items()}
-            for name in group:
-                outs.update(self._run(self._by_name[name], view, step, iteration, wall))
-            data.update(outs)
-        return data
+    def _record(self, report: StepReport, it: _Iteration):
+        """The iteration's residuals and times into the report and its log row."""
+        it.row = {"step": report.step, "time": report.time, "iteration": it.k}
+        for f in self.layout.fields:
+            nr, nxt = it.residual[f], it.value[f]
+            rel = nr / nxt if nxt > 0 else (0.0 if nr == 0 else math.inf)
+            report.residuals[f].append(nr)
+            report.relative_residuals[f].append(rel)
+            it.row[f"res_abs:{f}"] = nr
+            it.row[f"res_rel:{f}"] = rel
+        for n, t in it.wall.items():
+            report.wall_time[n] += t
+            it.row[f"wall:{n}"] = t
+        report.iterations = it.k + 1
 
-    def solve_step(self, step: int, time: float) -> StepReport:
-        """Run the coupling iterations of one step (time window).
+    def _check_divergence(self, report, it, step):
+        exc = self.convergence.divergence(it.residual, step, it.k)
+        if exc is not None:
+            self._log_iteration(report, it, None)
+            raise exc
 
-        Returns a :class:`StepReport`; raises :class:`CouplingDiverged` or
-        (``on_max_iterations="error"``) :class:`CouplingNotConverged`.  Log
-        rows of the iterations done so far are on disk when it raises.
-        After a raise :attr:`values` still hold the previous step's data, but
-        the acceleration has seen the failed iterations: to retry the step
-        (e.g. with a smaller time step) load a :meth:`state_dict` taken
-        before it.
-        """
+    def _end_iterations(self, report, it, converged):
+        """Converged, or out of iterations: raise or (``"warn"``) accept."""
+        if converged:
+            report.converged, report.status = True, "converged"
+            return
+        report.status = "max_iterations"
         conv = self.convergence
-        acc = self.acceleration
-        lay = self.layout
-        names = [p.name for p in self.participants]
-        report = StepReport(step=step, time=time,
-                            residuals={f: [] for f in lay.fields},
-                            relative_residuals={f: [] for f in lay.fields},
-                            wall_time={n: 0.0 for n in names})
-        for p in self.participants:
-            if p.on_step_begin is not None:
-                p.on_step_begin(step, time)
-        self._linear_columns, self._linear_time = 0, 0.0
-        acc.begin_step()
-        conv.begin_step()
-        x_n = lay.pack(self._values)      # last step's converged values
-        x = x_n.copy()
-        if self.extrapolation == 1 and self._previous_x is not None:
-            x = 2.0 * x_n - self._previous_x
-        first = None
-        data = None
-        try:
-            for k in range(conv.max_iterations):
-                wall = {n: 0.0 for n in names}
-                data = self._evaluate(x, step, k, wall)
-                xt = lay.pack(data)
-                r = xt - x
-                nr, nxt = lay.field_norms_many([r, xt], self.reducer)
-                # reference of the divergence bound: each field's first residual
-                # above its absolute floor (a field fed only by others starts at 0)
-                if first is None:
-                    first = dict(nr)
-                for f in lay.fields:
-                    if first[f] <= conv.absolute_of(f):
-                        first[f] = nr[f]
-                for f in lay.fields:
-                    report.residuals[f].append(nr[f])
-                    report.relative_residuals[f].append(
-                        nr[f] / nxt[f] if nxt[f] > 0 else (0.0 if nr[f] == 0 else math.inf))
-                report.wall_time_iterations.append(wall)
-                for n in names:
-                    report.wall_time[n] += wall[n]
-                report.iterations = k + 1
-                row = {"step": step, "time": time, "iteration": k}
-                for f in lay.fields:
-                    row[f"res_abs:{f}"] = nr[f]
-                    row[f"res_rel:{f}"] = report.relative_residuals[f][-1]
-                for n in names:
-                    row[f"wall:{n}"] = wall[n]
+        if conv.on_max_iterations == "error":
+            raise CouplingNotConverged(report.step, it.k, it.residual, conv.thresholds(it.value))
+        logger.warning("coupling step %d not converged after %d iterations "
+                       "(residuals %s); continuing", report.step, it.k + 1,
+                       ", ".join(f"{f}: {v:.3e}" for f, v in it.residual.items()))
 
-                bad = conv.diverged_field(nr, first)
-                if bad is not None:
-                    self._log_iteration(row, None, report)
-                    raise CouplingDiverged(
-                        f"coupling diverged in step {step}, iteration {k}: residual of "
-                        f"field {bad!r} is {nr[bad]:.3e} (first significant residual of the step "
-                        f"{first[bad]:.3e}, bound factor {conv.divergence_factor:g}; grown in "
-                        f"each of the last {conv.divergence_window} iterations)",
-                        step=step, iteration=k, field=bad, residuals=nr)
-                self.current_data = data
-                acc.observe(x, xt, r)
-                done = all(conv.field_converged(nr, nxt).values())
-                if done and k + 1 >= conv.min_iterations:
-                    report.converged = True
-                    report.status = "converged"
-                    self._log_iteration(row, self._info_no_update(), report)
-                    break
-                if k + 1 == conv.max_iterations:
-                    self._log_iteration(row, self._info_no_update(), report)
-                    report.status = "max_iterations"
-                    if conv.on_max_iterations == "error":
-                        raise CouplingNotConverged(step, k, nr, conv.thresholds(nxt))
-                    logger.warning("coupling step %d not converged after %d iterations "
-                                   "(residuals %s); continuing", step, k + 1,
-                                   ", ".join(f"{f}: {v:.3e}" for f, v in nr.items()))
-                    break
-                x_new = acc.update()
-                self._log_iteration(row, acc.info(), report)
-                x = x_new
-        except CouplingDiverged:
-            self._linear_figures(report)
-            report.status = "diverged"
-            self._log_step(report)
-            raise
-        except CouplingNotConverged:
-            self._linear_figures(report)
-            report.status = "not_converged"
-            self._log_step(report)
-            raise
+    def _close_failed_step(self, report, exc):
         self._linear_figures(report)
-        acc.end_step(report.converged)
+        report.status = "diverged" if isinstance(exc, CouplingDiverged) else "not_converged"
+        self._log_step(report)
+
+    def _accept(self, report, data, x_n):
+        """Accept the step's last iterate: the acceleration's memory, the
+        values, the extrapolation history, the logs, the participants."""
+        self._linear_figures(report)
+        self.acceleration.end_step(report.converged)
         self._values = data
         self._previous_x = x_n if self.extrapolation == 1 else None
         self.steps_done += 1
         self._log_step(report)
         for p in self.participants:
             if p.on_step_end is not None:
-                p.on_step_end(step, time, report.converged)
-        return report
+                p.on_step_end(report.step, report.time, report.converged)
 
+    # ---------------------------------------------------------------- logs
     def _linear_figures(self, report):
         report.linear_columns = self._linear_columns
         report.linear_time = self._linear_time
@@ -411,15 +452,15 @@ class CouplingScheme:
         info.update(qn_used=0, omega=math.nan)
         return info
 
-    def _log_iteration(self, row, info, report):
+    def _log_iteration(self, report, it, info):
         info = info or {"omega": math.nan, "qn_used": 0, "qn_filtered": 0, "qn_dropped": 0}
-        row.update(info)
+        it.row.update(info)
         report.qn_used.append(int(info["qn_used"]))
         report.qn_filtered.append(int(info["qn_filtered"]))
         report.qn_dropped.append(int(info["qn_dropped"]))
         report.omega.append(float(info["omega"]))
         if self.log is not None:
-            self.log.write_iteration(row)
+            self.log.write_iteration(it.row)
 
     def _log_step(self, report):
         if self.log is None:

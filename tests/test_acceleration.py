@@ -1,7 +1,7 @@
 """Tests of the accelerations (couplers/acceleration.py) on algebraic maps,
 and end to end on the spinal segment at the seed's parameters.
 
-The algebraic systems and helpers come from test_couplers.py.  The published
+The algebraic systems and helpers come from coupled_systems.py.  The published
 QR2 filter rule (Haelterman et al. 2016; preCICE's QR2Filter) is checked
 against a dense numpy reference written here from its definition, and the
 rule it replaces (a new column is rejected when nearly dependent on the kept
@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from couplers import (IQNILS, IQNIMVJ, Aitken, ConstantRelaxation, Convergence, CouplingScheme,
+from couplers import (IQNILS, IQNIMVJ, Aitken, ConstantRelaxation, CouplingScheme,
                       IterationLog, Participant, make_acceleration)
 from couplers.acceleration import keys_of
-from test_couplers import (QN, SCALES2, SCALES3, SIZES3, SPEC2, SPEC3, added_mass_system, aitken,
-                           imvj, iqn, random_system, rel_err, scheme_for)
+from coupled_systems import (QN, SCALES2, SCALES3, SIZES3, SPEC2, SPEC3, added_mass_system,
+                             aitken, convergence, imvj, iqn, random_system, rel_err, scheme_for)
 
 SELF = MPI.COMM_SELF
 
@@ -51,7 +51,7 @@ class SteppedMap:
         parts = [Participant("map", ["x"], ["y"], apply, on_step_begin=begin),
                  Participant("copy", ["y"], ["x"], lambda d: {"x": d["y"].copy()})]
         return CouplingScheme(parts, kind="serial", acceleration=acc, comm=SELF, log=log,
-                              convergence=Convergence(tol, 0.0, max_iterations=max_iterations),
+                              convergence=convergence(tol, 0.0, max_iterations=max_iterations),
                               initial={"x": np.zeros(self.n)})
 
     def run(self, acc, **kw):
@@ -175,7 +175,7 @@ def test_newest_column_is_never_the_one_dropped(flt):
         if acc._serial > had:          # a new pair was formed in this iteration
             seen.append(acc._cols.serial[acc._cols.order[0]] == acc._serial - 1)
     acc.observe = observe
-    sch = scheme_for(system, "serial", acc, conv=Convergence(1e-10, 0.0, max_iterations=100))
+    sch = scheme_for(system, "serial", acc, conv=convergence(1e-10, 0.0, max_iterations=100))
     reps = [sch.solve_step(k, 0.3 * k) for k in range(6)]
     assert all(r.converged for r in reps)
     assert len(seen) > 8 and all(seen)
@@ -206,7 +206,7 @@ def test_reuse_of_past_steps_reduces_iterations(scaling):
     for q in (0, 2):
         sch = scheme_for(system, "serial", iqn(omega=0.5, reuse=q, max_columns=60,
                                                scaling=scaling),
-                         conv=Convergence(1e-8, 0.0, max_iterations=200))
+                         conv=convergence(1e-8, 0.0, max_iterations=200))
         its = [sch.solve_step(k, 0.2 * k).iterations for k in range(8)]
         mean[q] = np.mean(its[1:])
         assert max(rel_err(sch.values, system.exact(0.2 * 7)).values()) < 1e-6
@@ -237,7 +237,7 @@ def test_frozen_scaling_carries_the_factorisation_across_steps():
 def test_max_columns_drops_oldest():
     system = random_system(SPEC3, SIZES3, SCALES3, strength=0.9, seed=12)
     acc = iqn(max_columns=3)
-    sch = scheme_for(system, "serial", acc, conv=Convergence(1e-10, 0.0, max_iterations=300))
+    sch = scheme_for(system, "serial", acc, conv=convergence(1e-10, 0.0, max_iterations=300))
     rep = sch.solve_step(0, 0.0)
     assert rep.converged and rep.total_dropped > 0 and max(rep.qn_used) == 3
     assert list(acc._cols.serial[acc._cols.order]) == sorted(acc._cols.serial[acc._cols.order],
@@ -254,14 +254,14 @@ def test_iqn_ils_finite_termination(kind, n):
     m = n if kind == "serial" else n // 2
     system = random_system(SPEC2, {"vf": m, "p": m}, SCALES2, strength=0.9, seed=5)
     sch = scheme_for(system, kind, iqn(omega=0.3, filter="QR2", filter_threshold=1e-12),
-                     conv=Convergence(1e-12, 0.0, max_iterations=50))
+                     conv=convergence(1e-12, 0.0, max_iterations=50))
     rep = sch.solve_step(0, 0.0)
     assert rep.converged and rep.iterations <= n + 2, rep.iterations
     first = {f: v[0] for f, v in rep.residuals.items()}
     # residual reduced by ~1e12 at iteration n+1: round-off for cond ~ 10
     assert all(rep.residuals[f][min(n + 1, rep.iterations - 1)] < 1e-11 * first[f] for f in first)
     rep_c = scheme_for(system, kind, ConstantRelaxation(1.0),
-                       conv=Convergence(1e-12, 0.0, max_iterations=500)).solve_step(0, 0.0)
+                       conv=convergence(1e-12, 0.0, max_iterations=500)).solve_step(0, 0.0)
     assert rep_c.iterations > 2 * rep.iterations
 
 
@@ -271,7 +271,7 @@ def test_near_zero_field_does_not_break_iqn(kind):
     coupled in both schemes, 'vf' in the parallel one."""
     scales = dict(SCALES3, vf=1e-14, ud=1e-14)
     system = random_system(SPEC3, SIZES3, scales, strength=0.7, seed=13, time_varying=True)
-    conv = Convergence(relative=1e-10, absolute={"*": 0.0, "vf": 1e-30, "ud": 1e-30},
+    conv = convergence(relative=1e-10, absolute={"*": 0.0, "vf": 1e-30, "ud": 1e-30},
                        max_iterations=100)
     for acc in (iqn(reuse=1), imvj()):
         sch = scheme_for(system, kind, acc, conv=conv)
@@ -304,7 +304,7 @@ def test_imvj_carries_the_jacobian_across_steps():
     runs = {}
     for name, acc in (("ils", iqn(reuse=0)), ("imvj", imvj()),
                       ("rsls", imvj(restart="RS-LS", chunk_size=3))):
-        sch = scheme_for(system, "serial", acc, conv=Convergence(1e-8, 0.0, max_iterations=200))
+        sch = scheme_for(system, "serial", acc, conv=convergence(1e-8, 0.0, max_iterations=200))
         runs[name] = [sch.solve_step(k, 0.2 * k).iterations for k in range(8)]
         assert max(rel_err(sch.values, system.exact(0.2 * 7)).values()) < 1e-6
     assert runs["imvj"][0] == runs["ils"][0]      # step 0: no Jacobian yet, the same method
@@ -318,7 +318,7 @@ def test_imvj_jacobian_satisfies_the_secant_equations():
     system = random_system(SPEC3, SIZES3, SCALES3, strength=0.9, seed=3, time_varying=True)
     for restart in ("none", "RS-LS"):
         acc = imvj(restart=restart, chunk_size=5)
-        sch = scheme_for(system, "serial", acc, conv=Convergence(1e-8, 0.0, max_iterations=200))
+        sch = scheme_for(system, "serial", acc, conv=convergence(1e-8, 0.0, max_iterations=200))
         for k in range(3):
             sch.solve_step(k, 0.2 * k)
             V, W = acc._cols.matrix("V"), acc._cols.matrix("W")
@@ -334,7 +334,7 @@ def test_imvj_jacobian_satisfies_the_secant_equations():
 def test_imvj_rs_ls_memory_stays_linear():
     system = random_system(SPEC3, SIZES3, SCALES3, strength=0.9, seed=8, time_varying=True)
     acc = imvj(restart="RS-LS", chunk_size=2)
-    sch = scheme_for(system, "serial", acc, conv=Convergence(1e-8, 0.0, max_iterations=200))
+    sch = scheme_for(system, "serial", acc, conv=convergence(1e-8, 0.0, max_iterations=200))
     for k in range(7):
         assert sch.solve_step(k, 0.1 * k).converged
         assert len(acc._chunks) <= 2                       # restarted every 2 steps

@@ -1,6 +1,6 @@
 """Interface Newton (couplers/newton.py) on small algebraic coupled systems.
 
-The systems of tests/test_couplers.py (affine participants, physical scales
+The systems of tests/coupled_systems.py (affine participants, physical scales
 1e-6 m/s against 1e3 Pa) are given their homogeneous passes (the same
 blocks without the right-hand side); their fixed point is the solution of
 one dense linear system solved here with numpy, independently of the code
@@ -14,11 +14,12 @@ import pickle
 import numpy as np
 import pytest
 
-from couplers import Convergence, CouplingScheme, Participant, make_acceleration
+from coupled_systems import (SCALES2, SCALES3, SCALES4, SIZES2, SIZES3, SIZES4, SPEC2, SPEC3,
+                             SPEC4, SELF, convergence, random_system, rel_err,
+                             schema_acceleration)
+from couplers import CouplingScheme, Participant, make_acceleration
 from couplers.newton import InterfaceNewton, assemble_jacobian
 from partitioned.config import ConfigError, load_config
-from test_couplers import (SCALES2, SCALES3, SCALES4, SIZES2, SIZES3, SIZES4, SPEC2, SPEC3,
-                           SPEC4, SELF, random_system, rel_err)
 
 SYSTEMS = {2: (SPEC2, SIZES2, SCALES2), 3: (SPEC3, SIZES3, SCALES3), 4: (SPEC4, SIZES4, SCALES4)}
 
@@ -38,11 +39,16 @@ def homogeneous_fn(system, reads, writes):
     return homogeneous
 
 
+def newton(**settings):
+    """An interface Newton with the config schema's defaults for what is not given."""
+    return schema_acceleration("interface-newton", **settings)
+
+
 def newton_scheme(system, kind, acc, conv=None):
     parts = system.participants()
     for p in parts:
         p.homogeneous = homogeneous_fn(system, p.reads, p.writes)
-    conv = conv or Convergence(relative=1e-10, absolute=0.0, max_iterations=20)
+    conv = conv or convergence(relative=1e-10, absolute=0.0, max_iterations=20)
     return CouplingScheme(parts, kind=kind, acceleration=acc, convergence=conv, comm=SELF,
                           initial=system.initial())
 
@@ -62,7 +68,7 @@ def unstable(n_part, seed=11):
 @pytest.mark.parametrize("n_part", [2, 3, 4])
 def test_one_newton_update_per_step(jacobian, kind, n_part):
     system = unstable(n_part)
-    sch = newton_scheme(system, kind, InterfaceNewton(jacobian=jacobian))
+    sch = newton_scheme(system, kind, newton(jacobian=jacobian))
     for step, t in enumerate([0.3, 0.6, 0.9, 1.2]):
         rep = sch.solve_step(step, t)
         # the map is affine: a residual, one exact update, the confirming sweep
@@ -83,13 +89,13 @@ def test_homogeneous_sweep_is_the_linear_part_of_a_sweep(kind):
     """J v from the homogeneous passes equals H(x + v) - H(x) of real sweeps
     (the map is affine, so this difference is exact up to round-off)."""
     system = unstable(4, seed=3)
-    sch = newton_scheme(system, kind, InterfaceNewton())
+    sch = newton_scheme(system, kind, newton())
     lay = sch.layout
     rng = np.random.default_rng(0)
     x = rng.standard_normal(lay.size) * lay.expand({f: system.scales[f] for f in lay.fields})
     V = rng.standard_normal((lay.size, 3)) * lay.expand({f: system.scales[f] for f in lay.fields})[:, None]
     JV = sch.homogeneous_sweep(V)
-    h = lambda y: lay.pack(sch._evaluate(y, 0, 0, {}))  # noqa: E731
+    h = lambda y: sch._sweep(y, 0, 0).xt  # noqa: E731
     for j in range(3):
         fd = h(x + V[:, j]) - h(x)
         # round-off of two sweeps of size ||H(x)|| ~ 900 ||x||: 1e-11 relative
@@ -101,7 +107,7 @@ def test_homogeneous_sweep_is_the_linear_part_of_a_sweep(kind):
 
 def test_assembled_jacobian_equals_the_blocks():
     system = unstable(2, seed=5)
-    sch = newton_scheme(system, "serial", InterfaceNewton())
+    sch = newton_scheme(system, "serial", newton())
     scale = sch.layout.expand({f: system.scales[f] for f in sch.layout.fields})
     J = assemble_jacobian(sch, scale, block_size=7)   # several blocks, a ragged last one
     M, idx = system.mhat()
@@ -116,7 +122,7 @@ def test_matrix_free_recycles_krylov_vectors_across_steps():
     the first lies in span{c} mapped by (I - J)^-1's Krylov space, which the
     store holds after step 1: later steps need no J v product at all."""
     system = unstable(3, seed=13)
-    sch = newton_scheme(system, "serial", InterfaceNewton(jacobian="matrix-free"))
+    sch = newton_scheme(system, "serial", newton(jacobian="matrix-free"))
     reps = [sch.solve_step(k, 0.2 * k) for k in range(6)]
     assert reps[0].linear_columns > 10
     assert all(r.iterations == 2 for r in reps)
@@ -126,7 +132,7 @@ def test_matrix_free_recycles_krylov_vectors_across_steps():
 @pytest.mark.parametrize("jacobian", ["assembled", "matrix-free"])
 def test_restart_is_bit_identical(jacobian):
     system = unstable(3, seed=17)
-    make = lambda: InterfaceNewton(jacobian=jacobian)  # noqa: E731
+    make = lambda: newton(jacobian=jacobian)  # noqa: E731
     ref = newton_scheme(system, "serial", make())
     reps_ref = [ref.solve_step(k, 0.1 * k) for k in range(4)]
     a = newton_scheme(system, "serial", make())
@@ -166,8 +172,8 @@ def test_piecewise_linear_participant_gets_one_jacobian_per_piece():
     parts.append(Participant("valve", ["vf"], ["q"], valve, homogeneous=valve_lin,
                              linearization_key=lambda at: bool(beta * (at["vf"].mean() - theta) > 0)))
     init = dict(system.initial(), q=np.zeros(1))
-    sch = CouplingScheme(parts, kind="parallel", acceleration=InterfaceNewton(),
-                         convergence=Convergence(1e-10, 0.0, max_iterations=20), comm=SELF,
+    sch = CouplingScheme(parts, kind="parallel", acceleration=newton(),
+                         convergence=convergence(1e-10, 0.0, max_iterations=20), comm=SELF,
                          initial=init)
     rep = sch.solve_step(0, 0.0)
     assert rep.converged and rep.iterations <= 4
@@ -186,10 +192,10 @@ def test_piecewise_linear_participant_gets_one_jacobian_per_piece():
 def test_bad_input_is_refused_with_a_clear_message():
     system = unstable(2)
     with pytest.raises(ValueError, match="homogeneous.*fluid"):
-        CouplingScheme(system.participants(), acceleration=InterfaceNewton(), comm=SELF,
-                       initial=system.initial())
+        CouplingScheme(system.participants(), kind="serial", acceleration=newton(),
+                       convergence=convergence(1e-10), comm=SELF, initial=system.initial())
     with pytest.raises(ValueError, match="jacobian"):
-        InterfaceNewton(jacobian="finite-differences")
+        newton(jacobian="finite-differences")
     with pytest.raises(ValueError, match="do not apply"):
         make_acceleration({"type": "interface-newton", "omega": 0.5})
     acc = make_acceleration({"type": "interface-newton", "jacobian": "matrix-free", "gmres_rtol": 1e-9,
