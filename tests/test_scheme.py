@@ -142,6 +142,26 @@ def test_nan_from_participant_raises_naming_it(tmp_path):
     assert steps[0]["status"] == "diverged" and steps[0]["converged"] == "0"
 
 
+def test_divergence_needs_growth_in_consecutive_iterations_beyond_the_bound():
+    """The rule of Convergence alone: saw-teeth beyond the bound (a
+    quasi-Newton transient) are no divergence; growth in
+    ``divergence_window`` consecutive iterations is, measured against the
+    first residual above the absolute floor; a NaN is at once."""
+    conv = convergence(1e-8, {"p": 1e-3}, divergence_factor=10.0, divergence_window=3).bind(["p"])
+    conv.begin_step()
+    saw = [1.0, 50.0, 200.0, 100.0, 300.0, 900.0, 400.0]   # never 3 growths in a row
+    assert all(conv.divergence({"p": r}, 0, k) is None for k, r in enumerate(saw))
+    conv.begin_step()
+    # a field fed by others starts at 0: the reference is its first residual 1.0
+    found = [conv.divergence({"p": r}, 4, k) for k, r in enumerate([0.0, 1.0, 20.0, 40.0, 80.0])]
+    assert found[:4] == [None] * 4
+    exc = found[4]
+    assert isinstance(exc, CouplingDiverged) and (exc.step, exc.iteration, exc.field) == (4, 4, "p")
+    assert "first significant residual of the step 1.000e+00" in str(exc)
+    conv.begin_step()
+    assert conv.divergence({"p": float("nan")}, 0, 0).field == "p"
+
+
 def test_max_iterations_error_and_warn(caplog):
     system = random_system(SPEC3, SIZES3, SCALES3, strength=0.9, seed=23)
     conv = convergence(1e-12, 0.0, max_iterations=4, on_max_iterations="error")
