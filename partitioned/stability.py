@@ -32,20 +32,17 @@ PROBE_SIZE = {"pressure": 1.0, "velocity": 1e-6, "force": 1e-6, "flow_rate": 1e-
 
 class Sweep:
     """One coupling sweep of a :class:`~partitioned.partitioned_solver.PartitionedSolver`
-    at time t as a function of the (probe-scaled) interface vector; it leaves
-    the subsolvers' accepted states untouched."""
+    at time t as a function of the (probe-scaled) interface vector: the
+    coupler's own homogeneous sweep, on its own layout of the interface
+    vector; it leaves the subsolvers' accepted states untouched."""
 
     def __init__(self, solver, t: float):
         from foundation.interface_fields import FIELD_KIND
         self.solver, self.scheme = solver, solver.scheme
-        self.by_name = {p.name: p for p in solver.participants}
-        self.fields = self.scheme.coupled_fields
         solver.time = t
-        self.base = {f: np.zeros_like(v) for f, v in self.scheme.values.items()}
-        self.sizes = {f: len(self.base[f]) for f in self.fields}
-        self.offsets = np.concatenate([[0], np.cumsum(list(self.sizes.values()))])
-        self.scale = np.concatenate([np.full(n, PROBE_SIZE[FIELD_KIND[f]])
-                                     for f, n in self.sizes.items()])
+        layout = self.scheme.layout
+        self.sizes = dict(layout.sizes)       # this rank's entries of each coupled field
+        self.scale = layout.expand({f: PROBE_SIZE[FIELD_KIND[f]] for f in layout.fields})
 
     def jacobian_action(self, v):
         """(scaled) J v, by one homogeneous sweep."""
@@ -53,7 +50,7 @@ class Sweep:
 
     @property
     def size(self) -> int:
-        return int(self.offsets[-1])
+        return self.scheme.layout.size
 
 
 def interface_jacobian(solver, t: float = 0.0, block_size: int = 400):
