@@ -302,7 +302,8 @@ class InterfaceNewton(Acceleration):
     def _append(self, st, Z, AZ):
         """Add pairs (Z, AZ = (I - J) Z) to the store: AZ orthonormalised against
         the store (block Gram-Schmidt, twice) and within itself (pivoted QR on
-        rank 0), Z transformed alike; numerically dependent pairs are dropped."""
+        rank 0), Z transformed alike; numerically dependent pairs are dropped.
+        Returns the number of pairs dropped."""
         if Z.shape[1] == 0:
             return 0
         room = self.max_recycled - st["Q"].shape[1]
@@ -313,8 +314,18 @@ class InterfaceNewton(Acceleration):
             H = self._dots(Q, AZ)
             AZ = AZ - Q @ H
             Z = Z - st["Z"] @ H
-        from scipy.linalg import qr, solve_triangular
-        g = self._rows.gather(AZ)
+        R, perm = self._independent_columns(AZ, room)
+        if len(perm):
+            Qn, Zn = self._orthonormalised(AZ[:, perm], Z[:, perm], R)
+            st["Q"] = np.hstack([st["Q"], Qn])
+            st["Z"] = np.hstack([st["Z"], Zn])
+        return Z.shape[1] - len(perm)
+
+    def _independent_columns(self, A, room):
+        """(R, perm): at most ``room`` numerically independent columns ``perm`` of
+        the distributed ``A`` and the R of their pivoted QR (rank 0, broadcast)."""
+        from scipy.linalg import qr
+        g = self._rows.gather(A)
         info = None
         if g is not None:
             _, R, perm = qr(g, mode="economic", pivoting=True, check_finite=False)
@@ -323,19 +334,18 @@ class InterfaceNewton(Acceleration):
             k = int(np.sum(d > 1e-10 * d[0])) if d.size and d[0] > 0 else 0
             k = min(k, room)
             info = (R[:k, :k], perm[:k])
-        R, perm = self._rows.bcast(info)
-        k = len(perm)
-        if k:
-            Qn = solve_triangular(R.T, AZ[:, perm].T, lower=True, check_finite=False).T
-            Zn = solve_triangular(R.T, Z[:, perm].T, lower=True, check_finite=False).T
-            # one more pass: X R^-1 loses orthogonality like eps * cond(R)
-            H = self._dots(Qn, Qn)
-            L = np.linalg.cholesky(H)
-            Qn = solve_triangular(L, Qn.T, lower=True, check_finite=False).T
-            Zn = solve_triangular(L, Zn.T, lower=True, check_finite=False).T
-            st["Q"] = np.hstack([st["Q"], Qn])
-            st["Z"] = np.hstack([st["Z"], Zn])
-        return Z.shape[1] - k
+        return self._rows.bcast(info)
+
+    def _orthonormalised(self, A, Z, R):
+        """``A R⁻¹`` made orthonormal (one more Cholesky pass: X R⁻¹ loses
+        orthogonality like eps · cond(R)), and Z transformed alike."""
+        from scipy.linalg import solve_triangular
+        Qn = solve_triangular(R.T, A.T, lower=True, check_finite=False).T
+        Zn = solve_triangular(R.T, Z.T, lower=True, check_finite=False).T
+        L = np.linalg.cholesky(self._dots(Qn, Qn))
+        Qn = solve_triangular(L, Qn.T, lower=True, check_finite=False).T
+        Zn = solve_triangular(L, Zn.T, lower=True, check_finite=False).T
+        return Qn, Zn
 
     def _apply(self, v, w):
         """Â v = w ⊙ (I - J)(v / w) for scaled columns v: one homogeneous sweep."""
