@@ -9,7 +9,10 @@ Main entry points: :class:`CouplingScheme` (serial Gauss–Seidel or parallel
 Jacobi implicit coupling), the accelerations :class:`ConstantRelaxation`,
 :class:`Aitken`, :class:`IQNILS`, :class:`IQNIMVJ` (all subclasses of :class:`Acceleration`;
 quasi-Newton methods of :class:`BaseQNAcceleration`), :func:`make_acceleration`
-(from a config section), :class:`Convergence`, :class:`IterationLog`.
+(from a config section), :class:`Convergence`, :class:`IterationLog`; the
+interface Newton is :class:`couplers.newton.InterfaceNewton`.  Constructors
+take every setting the config schema declares explicitly (the defaults live
+there); see docs/couplers.md.
 """
 from .acceleration import (Acceleration, Aitken, BaseQNAcceleration, ConstantRelaxation,
                            IQNILS, IQNIMVJ, make_acceleration)

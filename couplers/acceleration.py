@@ -16,6 +16,7 @@ Life cycle, driven by :class:`couplers.CouplingScheme` (one step = one time
 window)::
 
     acc.bind(layout, reducer, convergence)      # once
+    acc.attach_scheme(scheme)                   # once
     acc.begin_step()
     for each coupling iteration k:
         acc.observe(x_k, x̃_k, r_k)             # r_k = x̃_k - x_k
@@ -60,6 +61,8 @@ class Acceleration:
     """
 
     type_name = "base"
+    #: seconds spent in this step building an interface Jacobian (InterfaceNewton)
+    step_setup_time = 0.0
 
     def __init__(self, scaling):
         if scaling not in _SCALINGS:
@@ -81,6 +84,11 @@ class Acceleration:
         self.layout = layout
         self.reducer = reducer
         self.convergence = convergence
+
+    def attach_scheme(self, scheme):
+        """Called by the scheme after :meth:`bind`; an acceleration that applies
+        the participants' linear parts (:class:`~couplers.newton.InterfaceNewton`)
+        keeps the scheme as the source of ``J v``."""
 
     def begin_step(self):
         self._steps_begun += 1

@@ -161,9 +161,7 @@ class CouplingScheme:
             coupled, known=list(self.writer_of) + read_only)
         self.acceleration = acceleration
         acceleration.bind(self.layout, self.reducer, self.convergence)
-        attach = getattr(acceleration, "attach_scheme", None)
-        if attach is not None:   # an acceleration that uses the participants' linear parts
-            attach(self)
+        acceleration.attach_scheme(self)
         self.current_data = None        # every field at the last evaluated iterate
         self._linear_columns = 0
         self._linear_time = 0.0
@@ -445,7 +443,7 @@ class CouplingScheme:
     def _linear_figures(self, report):
         report.linear_columns = self._linear_columns
         report.linear_time = self._linear_time
-        report.setup_time = float(getattr(self.acceleration, "step_setup_time", 0.0))
+        report.setup_time = float(self.acceleration.step_setup_time)
 
     def _info_no_update(self):
         info = dict(self.acceleration.info())
