@@ -422,9 +422,9 @@ def test_iqn_ils_with_100_columns_converges_on_the_spinal_segment(tmp_path):
     """Issue 12: the seed's parameters, IQN-ILS with 100 columns and the
     default QR3 filter 1e-2 and divergence bound.  preCICE 3.4.1 needs
     282-346 iterations in step 0 on this map; the bound is 1.2 × 346 = 415
-    (measured here: 283 to 294 -- the transient amplifies round-off, so the
-    count moves with the summation order; the old filter rule did not
-    converge in 3000)."""
+    (measured here: 283 to 314 -- the transient amplifies round-off, so the
+    count moves with the summation order (314 on the machine of 2026-12-16);
+    the old filter rule did not converge in 3000)."""
     steps = _spinal_segment(tmp_path, ["time.end_time=0.0125", "solver.max_iterations=415",
                                        "solver.acceleration.max_columns=100",
                                        "solver.acceleration.reuse=8"])
@@ -437,7 +437,8 @@ def test_iqn_ils_with_100_columns_converges_on_the_spinal_segment(tmp_path):
 def test_iqn_imvj_converges_on_the_spinal_segment(tmp_path):
     """IQN-IMVJ (explicit Jacobian) at the seed's parameters: step 0 is
     IQN-ILS's (no Jacobian yet); step 1 starts from the carried Jacobian
-    and needs far fewer (measured 283 then 61; IQN-ILS with reuse 8: 130)."""
+    and needs far fewer (measured 283 then 61, and 314 then 58 on the
+    machine of 2026-12-16; IQN-ILS with reuse 8: 130)."""
     steps = _spinal_segment(tmp_path, ["time.end_time=0.025", "solver.max_iterations=415",
                                        "solver.acceleration.type=iqn-imvj",
                                        "solver.acceleration.max_columns=100"])
