@@ -18,8 +18,8 @@ from mpi4py import MPI
 from couplers import (IQNILS, IQNIMVJ, Aitken, ConstantRelaxation, CouplingScheme,
                       IterationLog, Participant, make_acceleration)
 from couplers.acceleration import keys_of
-from coupled_systems import (QN, SCALES2, SCALES3, SIZES3, SPEC2, SPEC3, added_mass_system,
-                             aitken, convergence, imvj, iqn, random_system, rel_err, scheme_for)
+from coupled_systems import (QN, SCALES2, SCALES3, SIZES3, SPEC2, SPEC3, aitken, convergence,
+                             imvj, iqn, random_system, rel_err, scheme_for)
 
 SELF = MPI.COMM_SELF
 
