@@ -36,6 +36,7 @@ import math
 import numpy as np
 
 from ._comm import Reducer
+from .layout import RowDistribution
 from .qr import HARD_DEPENDENCE, DistributedQR
 
 #: scale used for a field that is exactly zero and has a zero tolerance
@@ -602,25 +603,16 @@ class IQNIMVJ(BaseQNAcceleration):
         self.chunk_size = int(chunk_size)
         self._J = None           # explicit: local rows x all values
         self._chunks = []        # RS-LS: [(W̃_i local rows x m_i, Z_i m_i x local rows)]
-        self._offset = self._total = 0
+        self._rows = None        # the interface vector's rows over the ranks
 
     def bind(self, layout, reducer, convergence=None):
         super().bind(layout, reducer, convergence)
-        sizes = np.zeros(reducer.size)
-        sizes[reducer.rank] = layout.size
-        sizes = reducer.sum(sizes).astype(np.int64)
-        self._offset, self._total = int(sizes[:reducer.rank].sum()), int(sizes.sum())
-
-    def _gather(self, a):
-        """All rows of a row-distributed array on every rank."""
-        full = np.zeros((self._total,) + a.shape[1:])
-        full[self._offset:self._offset + a.shape[0]] = a
-        return self.reducer.sum(full)
+        self._rows = RowDistribution(reducer, layout.size)
 
     def _apply_jacobian(self, y):
         """``J_prev y`` for a vector or a matrix of local rows."""
         if self.restart == "none":
-            return self._J @ self._gather(y)
+            return self._J @ self._rows.allgather(y)
         out = np.zeros(y.shape)
         for Wt, Z in self._chunks:
             out += Wt @ self.reducer.sum(Z @ y)
@@ -651,8 +643,8 @@ class IQNIMVJ(BaseQNAcceleration):
         Wt = W - self._apply_jacobian(self._cols.matrix("V")) if self._has_jacobian() else W
         if self.restart == "none":
             if self._J is None:
-                self._J = np.zeros((self.layout.size, self._total))
-            self._J += Wt @ self._gather(Z.T).T
+                self._J = np.zeros((self.layout.size, self._rows.total))
+            self._J += Wt @ self._rows.allgather(Z.T).T
         elif len(self._chunks) + 1 > self.chunk_size:
             self._chunks = [(W, Z)]     # RS-LS restart: the least squares of the kept columns
         else:

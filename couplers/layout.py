@@ -1,4 +1,5 @@
-"""The interface vector: named data fields packed into one local array."""
+"""The interface vector: named data fields packed into one local array, and
+its rows over the ranks."""
 from __future__ import annotations
 
 from typing import Mapping, Sequence
@@ -63,3 +64,42 @@ class FieldLayout:
         for f in self.fields:
             out[self.slices[f]] = per_field[f]
         return out
+
+
+class RowDistribution:
+    """The packed interface vector's rows over the ranks: rank k owns the k-th
+    slice of the global vector (concatenation in rank order)."""
+
+    def __init__(self, reducer: Reducer, n_local: int):
+        self.reducer = reducer
+        self.comm = reducer.comm if reducer.size > 1 else None
+        self.counts = [n_local] if self.comm is None else self.comm.allgather(n_local)
+        self.rank = 0 if self.comm is None else self.comm.rank
+        self.start = int(sum(self.counts[:self.rank]))
+        self.total = int(sum(self.counts))
+
+    def allgather(self, a):
+        """Local rows -> global rows on every rank (zero-padded blocks summed
+        in one reduction)."""
+        full = np.zeros((self.total,) + a.shape[1:])
+        full[self.start:self.start + a.shape[0]] = a
+        return self.reducer.sum(full)
+
+    def gather(self, a):
+        """Local rows -> global rows on rank 0 (None elsewhere)."""
+        if self.comm is None:
+            return a
+        parts = self.comm.gather(a, root=0)
+        return np.concatenate(parts, axis=0) if self.rank == 0 else None
+
+    def scatter(self, a):
+        """Global rows on rank 0 -> this rank's rows."""
+        if self.comm is None:
+            return a
+        if self.rank == 0:
+            bounds = np.cumsum([0] + self.counts)
+            a = [a[b0:b1] for b0, b1 in zip(bounds[:-1], bounds[1:])]
+        return self.comm.scatter(a, root=0)
+
+    def bcast(self, obj):
+        return obj if self.comm is None else self.comm.bcast(obj, root=0)

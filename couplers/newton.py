@@ -67,6 +67,7 @@ import time as _time
 import numpy as np
 
 from .acceleration import Acceleration
+from .layout import RowDistribution
 
 JACOBIANS = ("assembled", "matrix-free")
 
@@ -77,37 +78,6 @@ NEWTON_MARGIN = 0.1
 def _max():
     from mpi4py import MPI
     return MPI.MAX
-
-
-class RowDistribution:
-    """The packed interface vector's rows over the ranks: rank k owns the k-th
-    slice of the global vector (concatenation in rank order)."""
-
-    def __init__(self, reducer, n_local: int):
-        self.comm = reducer.comm if reducer.size > 1 else None
-        self.counts = [n_local] if self.comm is None else self.comm.allgather(n_local)
-        self.rank = 0 if self.comm is None else self.comm.rank
-        self.start = int(sum(self.counts[:self.rank]))
-        self.total = int(sum(self.counts))
-
-    def gather(self, a):
-        """Local rows -> global rows on rank 0 (None elsewhere)."""
-        if self.comm is None:
-            return a
-        parts = self.comm.gather(a, root=0)
-        return np.concatenate(parts, axis=0) if self.rank == 0 else None
-
-    def scatter(self, a):
-        """Global rows on rank 0 -> this rank's rows."""
-        if self.comm is None:
-            return a
-        if self.rank == 0:
-            bounds = np.cumsum([0] + self.counts)
-            a = [a[b0:b1] for b0, b1 in zip(bounds[:-1], bounds[1:])]
-        return self.comm.scatter(a, root=0)
-
-    def bcast(self, obj):
-        return obj if self.comm is None else self.comm.bcast(obj, root=0)
 
 
 def assemble_jacobian(scheme, scale, block_size: int = 400):

@@ -232,7 +232,7 @@ from mpi4py import MPI
 sys.path.insert(0, {repo!r})
 sys.path.insert(0, {tests!r})
 from coupled_systems import random_system, SPEC3, SIZES3, SCALES3, SPEC4, SIZES4, SCALES4
-from coupled_systems import iqn, aitken, convergence
+from coupled_systems import iqn, imvj, aitken, convergence
 from couplers import CouplingScheme, Participant
 
 comm = MPI.COMM_WORLD
@@ -270,7 +270,8 @@ result = {{}}
 for label, spec, sizes, scales in (("3", SPEC3, SIZES3, SCALES3), ("4", SPEC4, SIZES4, SCALES4)):
     system = random_system(spec, sizes, scales, strength=0.8, seed=43, time_varying=True)
     own = {{f: split(n) for f, n in sizes.items()}}
-    for name, make in (("iqn", lambda: iqn(omega=0.5, reuse=1)), ("aitken", lambda: aitken(0.5, 1.5))):
+    for name, make in (("iqn", lambda: iqn(omega=0.5, reuse=1)), ("aitken", lambda: aitken(0.5, 1.5)),
+                       ("imvj", lambda: imvj(omega=0.5))):
         vals, its = run(system, sizes, comm, dist_parts(system, spec, own), make(), own)
         gathered = {{f: np.concatenate(comm.allgather(v)) for f, v in vals.items()}}
         if rank == 0:
@@ -296,7 +297,7 @@ def test_mpi_two_ranks_matches_serial(tmp_path):
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert line, proc.stdout + proc.stderr
     res = json.loads(line[0][len("RESULT "):])
-    assert len(res) == 4
+    assert len(res) == 6
     for name, r in res.items():
         assert r["its"] == r["serial_its"], (name, r)
         # same algorithm, only the summation order of the reductions differs:
