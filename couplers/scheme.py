@@ -162,7 +162,7 @@ class CouplingScheme:
         self.acceleration = acceleration
         acceleration.bind(self.layout, self.reducer, self.convergence)
         acceleration.attach_scheme(self)
-        self.current_data = None        # every field at the last evaluated iterate
+        self._last_data = None        # every field at the last evaluated iterate
         self._linear_columns = 0
         self._linear_time = 0.0
         self.log = log
@@ -298,7 +298,7 @@ class CouplingScheme:
     def _linearisation_point(self, at):
         if at is not None:
             return at
-        return self.current_data if self.current_data is not None else self._values
+        return self._last_data if self._last_data is not None else self._values
 
     # ----------------------------------------------------------- the step
     def solve_step(self, step: int, time: float) -> StepReport:
@@ -321,7 +321,7 @@ class CouplingScheme:
                 it = self._sweep(x, step, k)         # every participant once
                 self._record(report, it)
                 self._check_divergence(report, it, step)
-                self.current_data = it.data
+                self._last_data = it.data
                 acc.observe(it.x, it.xt, it.r)
                 converged = conv.converged(it.residual, it.value, k + 1)
                 if converged or k + 1 == conv.max_iterations:
