@@ -121,7 +121,7 @@ def child(what: str, refinement: int, steps: int, overrides: list[str]) -> dict:
     solver = make_solver(cfg, problem, None)
     if what == "monolithic":
         t0, c0 = time.perf_counter(), time.process_time()
-        direct = solver._solver(False)  # the operator of the closed valve
+        direct = solver.direct_solver(valve_open=False)
         out["factorisations"]["monolithic"] = {"seconds": time.perf_counter() - t0,
                                                "cpu_s": time.process_time() - c0,
                                                "dofs": direct.A.getSize()[0], **_mumps_stats(direct)}

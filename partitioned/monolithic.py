@@ -77,7 +77,9 @@ class MonolithicSolver:
         M.assemble()
         return M
 
-    def _solver(self, valve_open: bool):
+    def direct_solver(self, valve_open: bool = False) -> DirectSolver:
+        """The factorised monolithic operator of a valve state (built and
+        factorised on first use; the time counts into ``time_factorize``)."""
         if valve_open not in self._solvers:
             t0 = _time.perf_counter()
             A = self._operator(valve_open)
@@ -107,7 +109,7 @@ class MonolithicSolver:
             o = f.outputs["absorption_pressure"]
             shift = (float(o.offset()) if o.offset else 0.0) - self.problem.valve.threshold
             parts["fluid"].axpy(-self.problem.valve.beta * shift, f.inputs["absorption_rate"].B)
-        b = self._solver(valve_open).A.createVecLeft()
+        b = self.direct_solver(valve_open).A.createVecLeft()
         for k, n in enumerate(self.names):
             b.array[self._offsets[k]:self._offsets[k + 1]] = parts[n].array_r
             parts[n].destroy()
@@ -119,7 +121,7 @@ class MonolithicSolver:
         valve = self.problem.valve
         state = valve.open if valve is not None else False
         for attempt in range(3):
-            solver = self._solver(state)
+            solver = self.direct_solver(state)
             b = self._rhs(t, state)
             x = b.duplicate()
             solver.solve(b, x)

@@ -120,7 +120,7 @@ class LevelSections:
         self._dura_w = None
         if dura is not None:   # global bracketing nodes in z: (local node, weight) per level
             n = dura.n_owned
-            zs = dura._x_nodes[:n, 1]
+            zs = dura.node_coordinates[:n, 1]
             all_z = np.concatenate(self.comm.allgather(zs))
             owner = np.concatenate([np.full(len(a), r) for r, a in
                                     enumerate(self.comm.allgather(zs))])

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import math
 
-from foundation import parameters as P
 from foundation import signals
 from foundation import tags as T
 from partitioned.absorption_valve import AbsorptionValve

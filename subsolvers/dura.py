@@ -289,10 +289,12 @@ class DuraSolver(Subsolver):
         each tagged spinal level."""
         W, ftags = self.W, self.submesh.facet_tags
         fdim = self.mesh.topology.dim - 1
-        self._x_nodes = W.tabulate_dof_coordinates()
-        ref = np.asarray(self.terms.outward_reference(self._x_nodes.T), dtype=float).T  # (nodes, gdim)
+        #: coordinates [m] of the membrane nodes (local, ghosts included), and
+        #: the unit outward (radial) direction at each
+        self.node_coordinates = W.tabulate_dof_coordinates()
+        ref = np.asarray(self.terms.outward_reference(self.node_coordinates.T), dtype=float).T  # (nodes, gdim)
         norm = np.linalg.norm(ref, axis=1)
-        self._e_rad_nodes = ref / np.where(norm > 0, norm, 1.0)[:, None]
+        self.radial_directions = ref / np.where(norm > 0, norm, 1.0)[:, None]
         self._levels = {}
         for name, value in T.FACET.items():
             if name.startswith("level_") and ftags is not None:
@@ -428,7 +430,7 @@ class DuraSolver(Subsolver):
         the mean radial displacement [m] at tagged spinal levels."""
         dvec = compat.petsc_vec(self.d)
         arr = self.d.x.array.reshape(-1, self.bs)[: self.n_owned]
-        radial = np.sum(arr * self._e_rad_nodes[: self.n_owned, : self.bs], axis=1)
+        radial = np.sum(arr * self.radial_directions[: self.n_owned, : self.bs], axis=1)
         local_max = radial.max() if radial.size else -np.inf
         out = {
             "max_radial_displacement": self.comm.allreduce(float(local_max), op=MPI.MAX),

@@ -277,7 +277,7 @@ def pressurised_cylinder(n: int = 600, R: float = DURA_RADIUS, L: float = DURA_L
     solver = DuraSolver(sub, "axisymmetric", params, STEADY_DT, terms={"pressure": lambda t: p})
     solver.solve(STEADY_DT)
     ref = cylinder_closed_form(params, R, L, p)
-    xz = solver._x_nodes[: solver.n_owned, 1]
+    xz = solver.node_coordinates[: solver.n_owned, 1]
     d = solver.d.x.array.reshape(-1, 2)[: solver.n_owned]
     ew = comm.allreduce(float(np.max(np.abs(d[:, 0] - ref["w"](xz)), initial=0.0)), op=MPI.MAX)
     ev = comm.allreduce(float(np.max(np.abs(d[:, 1] - ref["v"](xz)), initial=0.0)), op=MPI.MAX)
@@ -422,9 +422,9 @@ def pressurised_cylinder_3d(h: float = 2e-3, R: float = DURA_RADIUS, L: float = 
     solver = DuraSolver(sub, "cartesian", P.DEFAULTS, STEADY_DT, terms={"pressure": lambda t: p})
     solver.solve(STEADY_DT)
     ref = cylinder_closed_form(P.DEFAULTS, R, L, p)
-    x = solver._x_nodes[: solver.n_owned]
+    x = solver.node_coordinates[: solver.n_owned]
     d = solver.d.x.array.reshape(-1, 3)[: solver.n_owned]
-    radial = np.sum(d * solver._e_rad_nodes[: solver.n_owned], axis=1)
+    radial = np.sum(d * solver.radial_directions[: solver.n_owned], axis=1)
     mid = np.abs(x[:, 2] - L / 2) < 0.5 * h
     w_mid = comm.allreduce(float(radial[mid].sum()), op=MPI.SUM) / comm.allreduce(int(mid.sum()), op=MPI.SUM)
     q = solver.quantities()
