@@ -297,36 +297,6 @@ def brinkman_channel(nx: int = 40, comm=MPI.COMM_WORLD, pressure_drop: float = 1
             "mean_pressure": q["mean_pressure_level_C2"]}
 
 
-# ------------------------------------------------------------------ timing
-def timing(mode: str = "axisymmetric", n: int = 64, comm=MPI.COMM_WORLD) -> dict:
-    """Assembly (construction), factorisation and one back-substitution times
-    for a channel mesh: axisymmetric n x 4n (about 26 n^2 dofs) or 3D n^3 box."""
-    from subsolvers.fluid import FluidSolver
-    t0 = time.perf_counter()
-    if mode == "axisymmetric":
-        sub = rectangle(comm, [0, 0], [1.0e-2, 4.0e-2], [n, 4 * n],
-                        {"x0": "axis_fluid", "x1": "wall", "y0": "open_caudal", "y1": "open_cranial"},
-                        sections={"level_C2": (1, 2.0e-2)})
-    else:
-        sub = box(comm, [0, 0, 0], [1.0e-2, 1.0e-2, 1.0e-2], [n, n, n],
-                  {"x0": "wall", "x1": "wall", "y0": "wall", "y1": "wall",
-                   "z0": "open_caudal", "z1": "open_cranial"})
-    t_mesh = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    s = FluidSolver(sub, mode if mode == "axisymmetric" else "cartesian", {}, 0.0125,
-                    terms={"traction": {"open_caudal": lambda t: -math.sin(t)}})
-    t_asm = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    s.factorize()
-    t_fact = time.perf_counter() - t0
-    s.solve(0.0125)
-    t0 = time.perf_counter()
-    s.solve(0.025)
-    t_solve = time.perf_counter() - t0
-    return {"mode": mode, "n": n, "dofs": s.A.getSize()[0], "mesh_s": t_mesh,
-            "assembly_s": t_asm, "factorisation_s": t_fact, "solve_s": t_solve}
-
-
 # ------------------------------------------------- coupling-block test scene
 COUPLING_PARAMS = {"fluid_density": 1.0, "fluid_viscosity": 1.0e-3, "permeability": 1.0e-2,
                    "trabecula_radius": 0.3, "injection_volume": 0.1, "injection_duration": 10.0,
