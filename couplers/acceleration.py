@@ -16,6 +16,7 @@ Life cycle, driven by :class:`couplers.CouplingScheme` (one step = one time
 window)::
 
     acc.bind(layout, reducer, convergence)      # once
+    acc.attach_scheme(scheme)                   # once
     acc.begin_step()
     for each coupling iteration k:
         acc.observe(x_k, x̃_k, r_k)             # r_k = x̃_k - x_k
@@ -35,6 +36,7 @@ import math
 import numpy as np
 
 from ._comm import Reducer
+from .layout import RowDistribution
 from .qr import HARD_DEPENDENCE, DistributedQR
 
 #: scale used for a field that is exactly zero and has a zero tolerance
@@ -60,6 +62,8 @@ class Acceleration:
     """
 
     type_name = "base"
+    #: seconds spent in this step building an interface Jacobian (InterfaceNewton)
+    step_setup_time = 0.0
 
     def __init__(self, scaling):
         if scaling not in _SCALINGS:
@@ -81,6 +85,11 @@ class Acceleration:
         self.layout = layout
         self.reducer = reducer
         self.convergence = convergence
+
+    def attach_scheme(self, scheme):
+        """Called by the scheme after :meth:`bind`; an acceleration that applies
+        the participants' linear parts (:class:`~couplers.newton.InterfaceNewton`)
+        keeps the scheme as the source of ``J v``."""
 
     def begin_step(self):
         self._steps_begun += 1
@@ -401,8 +410,7 @@ class BaseQNAcceleration(Acceleration):
         self._serial = 0            # creation counter (age of a column)
         self._qr = None
         self._prev_r = self._prev_xt = None
-        self.total_filtered = 0
-        self.total_dropped = 0
+        self.total_filtered = 0     # columns the filter deleted, whole run
         self._it_filtered = 0
         self._it_dropped = 0
         self._last_used = 0
@@ -415,10 +423,11 @@ class BaseQNAcceleration(Acceleration):
         self._cols = _Columns(layout.size, limit=self.max_columns + 1)
 
     # ----------------------------------------------------------- columns
-    def _delete(self, i, counter):
+    def _filter_out(self, i):
+        """Delete column i (filtered: counted as ``qn_filtered``)."""
         self._qr.delete(i)
         self._cols.remove(i)
-        setattr(self, counter, getattr(self, counter) + 1)
+        self._it_filtered += 1
 
     def _rebuild(self):
         """Factorise the stored columns newest-first, dropping the dependent ones."""
@@ -440,7 +449,7 @@ class BaseQNAcceleration(Acceleration):
         thr = HARD_DEPENDENCE if self.filter == "none" else self.filter_threshold
         k = self._qr.first_dependent(thr, 1, mode)
         while k is not None:
-            self._delete(k, "_it_filtered")
+            self._filter_out(k)
             k = self._qr.first_dependent(thr, k, mode)
 
     def _insert_newest(self):
@@ -457,11 +466,6 @@ class BaseQNAcceleration(Acceleration):
             self._qr.pop_back()
             self._cols.pop_back()
             self._it_dropped += 1
-
-    @property
-    def columns(self) -> int:
-        """Number of columns currently in the model."""
-        return len(self._cols)
 
     # -------------------------------------------------------- life cycle
     def begin_step(self):
@@ -490,7 +494,6 @@ class BaseQNAcceleration(Acceleration):
             self._insert_newest()
         self._drop_oldest()
         self.total_filtered += self._it_filtered
-        self.total_dropped += self._it_dropped
         self._prev_r, self._prev_xt = r.copy(), xt.copy()
         self._last_used = 0
         self._last_omega = math.nan
@@ -523,7 +526,7 @@ class BaseQNAcceleration(Acceleration):
     def state_dict(self):
         d = super().state_dict()
         d.update(cols=self._cols.state(), serial=self._serial,
-                 total_filtered=self.total_filtered, total_dropped=self.total_dropped)
+                 total_filtered=self.total_filtered)
         if self.scaling == "frozen":  # the factors themselves: rebuilding rounds differently
             d.update(Q=self._qr.Q.copy(), R=self._qr.R.copy())
         return d
@@ -533,7 +536,6 @@ class BaseQNAcceleration(Acceleration):
         self._cols = _Columns.from_state(d["cols"], self.layout.size, self.max_columns + 1)
         self._serial = int(d["serial"])
         self.total_filtered = int(d["total_filtered"])
-        self.total_dropped = int(d["total_dropped"])
         if "Q" in d:   # frozen scaling: the model continues as it was
             self._qr.set_factors(d["Q"], d["R"])
         else:          # rebuilt at the next step's first iteration (new scales)
@@ -601,40 +603,34 @@ class IQNIMVJ(BaseQNAcceleration):
         self.chunk_size = int(chunk_size)
         self._J = None           # explicit: local rows x all values
         self._chunks = []        # RS-LS: [(W̃_i local rows x m_i, Z_i m_i x local rows)]
-        self._offset = self._total = 0
+        self._rows = None        # the interface vector's rows over the ranks
 
     def bind(self, layout, reducer, convergence=None):
         super().bind(layout, reducer, convergence)
-        sizes = np.zeros(reducer.size)
-        sizes[reducer.rank] = layout.size
-        sizes = reducer.sum(sizes).astype(np.int64)
-        self._offset, self._total = int(sizes[:reducer.rank].sum()), int(sizes.sum())
-
-    def _gather(self, a):
-        """All rows of a row-distributed array on every rank."""
-        full = np.zeros((self._total,) + a.shape[1:])
-        full[self._offset:self._offset + a.shape[0]] = a
-        return self.reducer.sum(full)
+        self._rows = RowDistribution(reducer, layout.size)
 
     def _apply_jacobian(self, y):
         """``J_prev y`` for a vector or a matrix of local rows."""
         if self.restart == "none":
-            return self._J @ self._gather(y)
+            return self._J @ self._rows.allgather(y)
         out = np.zeros(y.shape)
         for Wt, Z in self._chunks:
             out += Wt @ self.reducer.sum(Z @ y)
         return out
 
+    def _has_jacobian(self) -> bool:
+        """Whether a past step has left an inverse Jacobian."""
+        return self._J is not None or bool(self._chunks)
+
     def _has_model(self):
-        return super()._has_model() or self._J is not None or bool(self._chunks)
+        return super()._has_model() or self._has_jacobian()
 
     def qn_update(self, x, xt, r):
-        jac = self._J is not None or bool(self._chunks)
         if len(self._cols) == 0:
             return xt - self._apply_jacobian(r)
         c = self._least_squares(r)
         xn = xt + self._cols.times("W", c)
-        if jac:
+        if self._has_jacobian():
             xn -= self._apply_jacobian(r + self._cols.times("V", c))
         return xn
 
@@ -644,12 +640,11 @@ class IQNIMVJ(BaseQNAcceleration):
         # Z = R^-1 Q^T D: (D V)^+ D, local columns
         Z = self._qr.solve((self._qr.Q * self._inv_scale[:, None]).T)
         W = self._cols.matrix("W")
-        has_jac = self._J is not None or bool(self._chunks)
-        Wt = W - self._apply_jacobian(self._cols.matrix("V")) if has_jac else W
+        Wt = W - self._apply_jacobian(self._cols.matrix("V")) if self._has_jacobian() else W
         if self.restart == "none":
             if self._J is None:
-                self._J = np.zeros((self.layout.size, self._total))
-            self._J += Wt @ self._gather(Z.T).T
+                self._J = np.zeros((self.layout.size, self._rows.total))
+            self._J += Wt @ self._rows.allgather(Z.T).T
         elif len(self._chunks) + 1 > self.chunk_size:
             self._chunks = [(W, Z)]     # RS-LS restart: the least squares of the kept columns
         else:

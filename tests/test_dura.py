@@ -23,7 +23,7 @@ from foundation import parameters as P
 from foundation import tags as T
 from partitioned.verification import dura as V
 from subsolvers.base import MissingTagError, SubmeshData
-from subsolvers.dura import DuraSolver
+from subsolvers.dura import DuraSolver, DuraTerms
 
 pytestmark = pytest.mark.fem  # builds meshes and assembles forms
 
@@ -95,7 +95,7 @@ def test_hoop_strain_sets_compliance():
     error the design notes warn about. Tolerance 1 %: the planar strip's
     boundary layer (ℓ = sqrt(ξk^dμ/k^e) ≈ 15 mm) decays to e^{-20} at mid-length."""
     sub = V.generator_line(V.DURA_RADIUS, V.DURA_LENGTH, 300)
-    s = DuraSolver(sub, "cartesian", P.DEFAULTS, V.STEADY_DT, pressure=lambda t: 100.0)
+    s = DuraSolver(sub, "cartesian", P.DEFAULTS, V.STEADY_DT, terms={"pressure": lambda t: 100.0})
     s.solve(V.STEADY_DT)
     w_planar = s.quantities()["max_radial_displacement"]
     ke = P.epidural_support(P.DEFAULTS)
@@ -138,7 +138,7 @@ def test_free_oscillation_on_foundation():
 @pytest.fixture(scope="module")
 def small():
     sub = V.generator_line(V.DURA_RADIUS, 0.05, 20)
-    s = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.0125, pressure=lambda t: 50.0 * t)
+    s = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.0125, terms={"pressure": lambda t: 50.0 * t})
     yield s
     s.destroy()
 
@@ -221,29 +221,67 @@ def test_checkpoint_round_trip(tmp_path):
     assert r["history"][-1]["volume_change"] != 0.0
 
 
+def _csr(M):
+    return [a.copy() for a in M.getValuesCSR()]
+
+
 def test_terms_and_validation():
     sub = V.generator_line(V.DURA_RADIUS, 0.05, 10)
-    with pytest.raises(ValueError, match="unknown terms"):
+    with pytest.raises(ValueError, match=r"dura: unknown terms \['bending'\]; "
+                                         r"known: \['inertia', 'membrane', 'shear', 'support', "
+                                         r"'pre_traction', 'held', 'pressure', 'outward_reference'\]"):
         DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"bending": True})
+    # a set of names is no longer a way to configure it: one way, as the others
+    with pytest.raises(TypeError, match="DuraTerms or a mapping"):
+        DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"inertia", "support"})
     # pre-traction balances p_0: with pressure p_0 prescribed the membrane stays at rest
     p0 = P.DEFAULTS["rest_pressure"]
-    s = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"pre_traction": True}, pressure=lambda t: p0)
+    s = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"pre_traction": True, "pressure": lambda t: p0})
     s.solve(0.01)
     assert compat.petsc_vec(s.solution).norm() < 1e-14
     s.destroy()
+
+
+def test_dataclass_terms_equal_their_mapping():
+    """A DuraTerms and the equivalent mapping build the same solver: the same
+    M, K, A, B bit for bit and the same step (nothing may differ by even one
+    rounding); the switches and the extra data (held ends, pressure) act."""
+    sub = V.generator_line(V.DURA_RADIUS, 0.05, 10)
+    load = lambda t: 40.0 * t  # noqa: E731  [Pa]
+    a = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01,
+                   terms={"shear": False, "held": ["rigid_wall"], "pressure": load})
+    b = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01,
+                   terms=DuraTerms(shear=False, held=("rigid_wall",), pressure=load))
+    assert a.terms.held == b.terms.held == ("rigid_wall",)
+    for M, N in ((a.M, b.M), (a.K, b.K), (a.A, b.A), (a.B, b.B)):
+        for x, y in zip(_csr(M), _csr(N)):
+            assert np.array_equal(x, y)
+    assert len(a.held_rows) == 2           # one held node x 2 components
+    with pytest.raises(TypeError, match="held is a sequence"):  # not 10 one-letter names
+        DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"held": "rigid_wall"})
+    a.solve(0.5)
+    b.solve(0.5)
+    ua, ub = compat.petsc_vec(a.solution), compat.petsc_vec(b.solution)
+    assert np.array_equal(ua.array, ub.array) and ua.norm() > 0
+    # the default (shear on, both ends held) is a different operator
+    c = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"pressure": load})
+    assert len(c.held_rows) == 4
+    assert (c.K.norm() - a.K.norm()) > 1e-6 * c.K.norm()
+    for s in (a, b, c):
+        s.destroy()
 
 
 def test_set_dt_equals_fresh_solver():
     """set_dt recombines A from the stored M, K: same step as a solver built with that dt."""
     sub = V.generator_line(V.DURA_RADIUS, 0.05, 10)
     init = dict(velocity=lambda x: np.vstack((1e-4 * np.sin(60 * x[1]), 0 * x[1])))
-    a = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, pressure=lambda t: 10.0)
+    a = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.01, terms={"pressure": lambda t: 10.0})
     a.set_state(**init)
     a.solve(0.01)
     a.set_dt(0.002)
     a.set_state(**init)
     a.solve(0.002)
-    b = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.002, pressure=lambda t: 10.0)
+    b = DuraSolver(sub, "axisymmetric", P.DEFAULTS, 0.002, terms={"pressure": lambda t: 10.0})
     b.set_state(**init)
     b.solve(0.002)
     ua, ub = compat.petsc_vec(a.solution), compat.petsc_vec(b.solution)
@@ -290,7 +328,7 @@ def test_mpi_two_processes(tmp_path):
     sub = V.generator_line(V.DURA_RADIUS, 0.1, 40, levels={"C2": 0.03})
     dt = 1.25e-3
     s = DuraSolver(sub, "axisymmetric", P.DEFAULTS, dt,
-                   pressure=lambda t: 100.0 * math.sin(2 * math.pi * t / 0.05))
+                   terms={"pressure": lambda t: 100.0 * math.sin(2 * math.pi * t / 0.05)})
     with h5py.File(ck, "r") as f:
         s.load_checkpoint(f["dura"])
     for k in (2, 3):
