@@ -42,11 +42,20 @@ the report names that tolerance for each strategy.
 and Δt × 2, the reference on the scene's own mesh), runs ``QUICK_STEPS``
 steps at ``QUICK_TOLERANCES`` with the cap ``QUICK_MAX_ITERATIONS``.
 
-Budget: every partitioned run has the iteration cap ``--max-iterations``
-(default: the config's ``solver.max_iterations``), printed in the report; a
-strategy that fails at a tolerance is not run at the tighter ones (the
-table says so, with the failure message of the looser run). Results are
-written after every run (``study.csv``/``study.md``), figures at the end.
+Default set (:func:`not_by_default`): the serial scheme with one transmission
+on both interfaces, IQN-IMVJ with restart only; ``--strategies all`` runs
+every strategy, and every one not run is a row with its reason. A strategy of
+another acceleration type than the config's gets whole quasi-Newton memory
+and a relaxation factor from the dominant interface eigenvalue
+(:func:`strategy_config`).
+
+Budget: every partitioned run has the iteration cap ``MAX_ITERATIONS`` per
+step and ``RUN_BUDGET_S`` CPU seconds per run (``--max-iterations``,
+``--budget``), printed in the report; a strategy that fails at a tolerance
+is not run at the tighter ones (the table says so, with the failure message
+of the looser run). ``--workers N`` splits the strategies over N processes
+(:func:`run`). Results are written after every run (``study.csv``/``study.md``,
+``study_rows.json``), figures at the end.
 """
 from __future__ import annotations
 
