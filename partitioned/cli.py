@@ -109,7 +109,7 @@ def cmd_study(args) -> int:
     s = study.run(cfg, outdir, quick=args.quick, tolerances=args.tolerances,
                   max_iterations=args.max_iterations, steps=args.steps, strategy_filter=keep,
                   budget_s=args.budget, shard=shard, workers=args.workers,
-                  argv=study.worker_argv(sys.argv[1:]), report_only=args.report_only)
+                  argv=study.worker_argv(args.argv), report_only=args.report_only)
     if args.shard:
         return 0
     if MPI.COMM_WORLD.rank == 0:
@@ -233,6 +233,7 @@ def main(argv=None) -> int:
     p.add_argument("--modes", nargs="*", choices=("axisymmetric", "cartesian"))
     p.set_defaults(func=cmd_verify)
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # study --workers repeats it
     try:
         return args.func(args)
     except ConfigError as exc:
