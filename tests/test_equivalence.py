@@ -83,6 +83,19 @@ def scene(request):
     return request.param, cfg, problem
 
 
+def _print_rows(capsys, title, rows):
+    """One line per partitioned variant: iterations and the largest relative
+    difference to the monolithic solution (what the README quotes)."""
+    with capsys.disabled():
+        if MPI.COMM_WORLD.rank == 0:
+            print(f"\n{title}:")
+            for r in rows[1:]:
+                errs = [v for k, v in r.items() if k.startswith("error_") and k != "error_quantities"]
+                print(f"  {r['method']:40s} iterations/step {r['mean_iterations']:7.1f} (max "
+                      f"{r['max_iterations']:4d})  max rel. difference {max(errs, default=float('nan')):.1e}"
+                      f"  {r['status'][:60]}")
+
+
 def test_partitioned_equals_monolithic(scene, capsys):
     name, cfg, problem = scene
     initial = compare.InitialState(problem)
@@ -96,13 +109,7 @@ def test_partitioned_equals_monolithic(scene, capsys):
                                  max_iterations=2000)
     if cfg["physics"]["absorption_valve"]:  # the scene must exercise the open valve
         assert all(q["valve.absorption_rate_ml_per_s"] > 0 for q in runs[0].quantities)
-    with capsys.disabled():
-        if MPI.COMM_WORLD.rank == 0:
-            print(f"\n{name}:")
-            for r in rows[1:]:
-                errs = {k[6:]: v for k, v in r.items() if k.startswith("error_") and k != "error_quantities"}
-                print(f"  {r['method']:34s} iterations/step {r['mean_iterations']:7.1f} (max {r['max_iterations']:4d})"
-                      f"  max rel. difference {max(errs.values(), default=float('nan')):.1e}  {r['status'][:60]}")
+    _print_rows(capsys, name, rows)
     for r in rows[1:]:
         assert r["status"] == "ok", (r["method"], r["status"])
         assert r["steps"] == STEPS
@@ -176,15 +183,8 @@ def test_robin_partitioned_equals_monolithic(scene, capsys):
     runs, rows = compare.compare(cfg, problem, variants, steps=STEPS, relative_tolerance=1e-10,
                                  max_iterations=2000)
     problem.set_transmission(None, None)
-    with capsys.disabled():
-        if MPI.COMM_WORLD.rank == 0:
-            w = robin.weights(cfg, problem)
-            print(f"\n{name}, Robin (alpha_sigma {w['sigma']}, alpha_dura {w['dura']} Pa s/m):")
-            for r in rows[1:]:
-                errs = [v for k, v in r.items() if k.startswith("error_") and k != "error_quantities"]
-                print(f"  {r['method']:20s} iterations/step {r['mean_iterations']:7.1f} (max "
-                      f"{r['max_iterations']:4d})  max rel. difference {max(errs, default=float('nan')):.1e}"
-                      f"  {r['status'][:60]}")
+    w = robin.weights(cfg, problem)
+    _print_rows(capsys, f"{name}, Robin (alpha_sigma {w['sigma']}, alpha_dura {w['dura']} Pa s/m)", rows)
     for r in rows[1:]:
         assert r["status"] == "ok", (r["method"], r["status"])
         assert r["steps"] == STEPS
@@ -242,13 +242,7 @@ def test_interface_newton_equals_monolithic_at_seed_parameters(seed_scene, capsy
                                  max_iterations=10)
     if cfg["physics"]["absorption_valve"]:
         assert all(q["valve.absorption_rate_ml_per_s"] > 0 for q in runs[0].quantities)
-    with capsys.disabled():
-        if MPI.COMM_WORLD.rank == 0:
-            print(f"\n{name} (seed parameters):")
-            for r in rows[1:]:
-                errs = {k[6:]: v for k, v in r.items() if k.startswith("error_") and k != "error_quantities"}
-                print(f"  {r['method']:40s} iterations/step {r['mean_iterations']:4.1f} (max {r['max_iterations']:2d})"
-                      f"  max rel. difference {max(errs.values(), default=float('nan')):.1e}  {r['status'][:60]}")
+    _print_rows(capsys, f"{name} (seed parameters)", rows)
     for r in rows[1:]:
         assert r["status"] == "ok", (r["method"], r["status"])
         assert r["steps"] == STEPS
