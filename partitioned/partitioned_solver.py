@@ -17,6 +17,9 @@ class PartitionedSolver:
     def __init__(self, problem: CoupledProblem, scheme_factory):
         self.problem = problem
         self.time = 0.0
+        # b_i(t) of each subsolver, assembled once per step (a step's passes all
+        # solve with the same b_i); None outside solve_step
+        self._step_rhs = None
         participants = []
         for name in problem.subsolvers:
             reads = [l for l in problem.links if l.receiver == name]
@@ -66,7 +69,12 @@ class PartitionedSolver:
             if "absorption_rate" in data:
                 inputs["absorption_rate"] = comm.bcast(
                     float(data["absorption_rate"][0]) if self._root() else None, root=0)
-            outputs = sub.solve(self.time, inputs)
+            rhs = None
+            if self._step_rhs is not None:
+                if name not in self._step_rhs:
+                    self._step_rhs[name] = sub.rhs(self.time).copy()
+                rhs = self._step_rhs[name]
+            outputs = sub.solve(self.time, inputs, rhs)
             result = {}
             for link in writes:
                 z = link.transfer.apply(outputs[link.output])
@@ -138,17 +146,39 @@ class PartitionedSolver:
                 b = sub.inputs["absorption_rate"].B.getArray(readonly=True)
                 R.getDenseArray()[:] -= np.outer(b, q)
                 R.assemble()
-            X = dense(n, m)
+            # directions this subsolver does not see (a zero right-hand side on
+            # every rank: e.g. interface entries at the fluid's Dirichlet rows,
+            # 653 of the 5,982 columns of J on the default cns) have a zero
+            # solution: only the others are solved (docs/step_cost.md)
+            seen = np.zeros(m, dtype=np.int32)
+            comm.Allreduce(np.any(R.getDenseArray() != 0.0, axis=0).astype(np.int32), seen,
+                           op=MPI.MAX)
+            live = np.flatnonzero(seen)
+            has_valve = "absorption_pressure" in sub.outputs and self.problem.valve is not None
+            result = {l.field: np.zeros((len(l.transfer.rows), m)) for l in writes}
+            if has_valve:
+                result["absorption_pressure"] = np.zeros((1 if self._root() else 0, m))
+            if live.size == 0:
+                R.destroy()
+                PETSc.garbage_cleanup(comm)
+                return result
+            if live.size < m:
+                R_live = dense(n, live.size)
+                R_live.getDenseArray()[:] = R.getDenseArray()[:, live]
+                R_live.assemble()
+                R.destroy()
+                R = R_live
+            X = dense(n, live.size)
             sub.factorize().solve_block(R, X)
-            result = {}
             for link in writes:
                 CX = C_sub[link.field].matMult(X)
-                result[link.field] = CX.getDenseArray().copy()
+                result[link.field][:, live] = CX.getDenseArray()
                 CX.destroy()
-            if "absorption_pressure" in sub.outputs and self.problem.valve is not None:
+            if has_valve:
                 o = sub.outputs["absorption_pressure"].O.getArray(readonly=True)
                 p = comm.allreduce(o @ X.getDenseArray(), op=MPI.SUM)
-                result["absorption_pressure"] = p[None, :] if self._root() else np.zeros((0, m))
+                if self._root():
+                    result["absorption_pressure"][0, live] = p
             for o in (R, X):
                 o.destroy()
             PETSc.garbage_cleanup(comm)  # see Subsolver.solve
@@ -173,4 +203,10 @@ class PartitionedSolver:
 
     def solve_step(self, step: int, t: float):
         self.time = t
-        return self.scheme.solve_step(step, t)
+        self._step_rhs = {}
+        try:
+            return self.scheme.solve_step(step, t)
+        finally:   # the accepted state changes after the step: b_i with it
+            for b in self._step_rhs.values():
+                b.destroy()
+            self._step_rhs = None

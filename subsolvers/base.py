@@ -153,11 +153,14 @@ class Subsolver:
             self._solver = DirectSolver(self.A, self.name, self.petsc_options)
         return self._solver
 
-    def solve(self, t: float, inputs: dict | None = None):
+    def solve(self, t: float, inputs: dict | None = None, rhs=None):
         """Solve (1) for x at time t given input data (PETSc Vecs in the
-        inputs' spaces, or floats for 0D inputs); returns the outputs (2)."""
+        inputs' spaces, or floats for 0D inputs); returns the outputs (2).
+        ``rhs``: b_i(t) of (1) if the caller already has it for this t and
+        state (a coupling step solves several times with the same b_i; not
+        modified), else it is assembled here."""
         solver = self.factorize()
-        b = self.rhs(t).copy()
+        b = (self.rhs(t) if rhs is None else rhs).copy()
         for name, y in (inputs or {}).items():
             inp = self.inputs[name]
             if inp.space is None:

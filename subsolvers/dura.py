@@ -388,8 +388,8 @@ class DuraSolver(Subsolver):
         arr[self.held_rows] = 0.0
         return b
 
-    def solve(self, t: float, inputs: dict | None = None):
-        out = super().solve(t, inputs)
+    def solve(self, t: float, inputs: dict | None = None, rhs=None):
+        out = super().solve(t, inputs, rhs)
         self._update_displacement()
         return out
 

@@ -46,6 +46,9 @@ class DirectSolver:
         self.ksp.getPC().setReusePreconditioner(True)
         self.uses_mumps = (self.ksp.getPC().getType() == "lu"
                            and self.ksp.getPC().getFactorSolverType() == "mumps")
+        # a solve is one back-substitution with the factor (see solve)
+        self._direct = (self.ksp.getType() == "preonly"
+                        and self.ksp.getPC().getType() in ("lu", "cholesky"))
         self.factorize()
 
     def factorize(self):
@@ -66,11 +69,23 @@ class DirectSolver:
                                     " -10: singular matrix)")
 
     def solve(self, b, x):
-        """Solve A x = b into x; raises if the result is unusable."""
-        self.ksp.solve(b, x)
-        reason = self.ksp.getConvergedReason()
-        if reason < 0:
-            raise LinearSolverError(f"{self.name}: solve failed, KSP converged reason {reason}")
+        """Solve A x = b into x; raises if the result is unusable.
+
+        With a direct factorisation the factor's MatSolve is called itself:
+        the same back-substitution (bit for bit) as KSPSolve with ``preonly``,
+        without the KSP's per-call option queries and checks (about 1.5 ms a
+        call on the default cns fluid, 6 calls per partitioned step;
+        docs/step_cost.md)."""
+        if self._direct:
+            try:
+                self.ksp.getPC().getFactorMatrix().solve(b, x)
+            except PETSc.Error as exc:
+                raise LinearSolverError(f"{self.name}: solve failed ({exc})") from exc
+        else:
+            self.ksp.solve(b, x)
+            reason = self.ksp.getConvergedReason()
+            if reason < 0:
+                raise LinearSolverError(f"{self.name}: solve failed, KSP converged reason {reason}")
         self._check_mumps("solve")
         norm = x.norm()
         if norm != norm or norm == float("inf"):
