@@ -112,6 +112,21 @@ class PartitionedSolver:
         B_sub = {l.field: sub.inputs[l.input].B.createSubMatrix(
             stride(sub.inputs[l.input].B, 0),
             interface_is(sub.inputs[l.input].B, 1, l.transfer.rows)) for l in reads}
+        # the received entries B_k depends on at all (a nonzero column): a
+        # direction that is zero on all of them has a zero right-hand side and
+        # so a zero solution, and is not solved for (e.g. the interface entries
+        # at the fluid's Dirichlet rows: 653 of the 5,982 columns of J on the
+        # default cns; docs/step_cost.md)
+        seen = {}
+        for field, B in B_sub.items():
+            _, cols, vals = B.getValuesCSR()   # this rank's rows, global columns
+            col = B.createVecRight()
+            col.set(0.0)
+            cols = np.unique(cols[vals != 0.0]).astype(PETSc.IntType)
+            col.setValues(cols, np.ones(cols.size), addv=PETSc.InsertMode.ADD_VALUES)
+            col.assemble()
+            seen[field] = col.getArray(readonly=True) > 0.0
+            col.destroy()
         C_sub = {}
         for l in writes:
             C = l.transfer.M.matMult(sub.outputs[l.output].O)
@@ -121,12 +136,30 @@ class PartitionedSolver:
         def homogeneous(data, at):
             m = next(iter(data.values())).shape[1]
             n = sub.A.getLocalSize()[0]
+            has_valve = "absorption_pressure" in sub.outputs and self.problem.valve is not None
+            q = None
+            if "absorption_rate" in data:
+                q = comm.bcast(data["absorption_rate"][0].copy() if self._root() else None, root=0)
+            local = np.zeros(m, dtype=np.int32)   # directions with a nonzero right-hand side
+            for link in reads:
+                local |= np.any(data[link.field][seen[link.field]] != 0.0, axis=0)
+            live = np.zeros(m, dtype=np.int32)
+            comm.Allreduce(local, live, op=MPI.MAX)
+            if q is not None:
+                live |= (q != 0.0)
+            live = np.flatnonzero(live)
+            k = live.size
+            result = {l.field: np.zeros((len(l.transfer.rows), m)) for l in writes}
+            if has_valve:
+                result["absorption_pressure"] = np.zeros((1 if self._root() else 0, m))
+            if k == 0:
+                return result
             R = None
             for link in reads:
-                Yd = data[link.field]
+                Yd = data[link.field][:, live]
                 if comm.allreduce(int(np.any(Yd != 0.0)), op=MPI.MAX) == 0:
                     continue  # a zero block of directions: nothing to solve for
-                Y = dense(Yd.shape[0], m)
+                Y = dense(Yd.shape[0], k)
                 Y.getDenseArray()[:] = Yd
                 Y.assemble()
                 BY = B_sub[link.field].matMult(Y)
@@ -138,37 +171,14 @@ class PartitionedSolver:
                     R.axpy(-1.0, BY)
                     BY.destroy()
             if R is None:
-                R = dense(n, m)
+                R = dense(n, k)
                 R.getDenseArray()[:] = 0.0
                 R.assemble()
-            if "absorption_rate" in data:
-                q = comm.bcast(data["absorption_rate"][0].copy() if self._root() else None, root=0)
+            if q is not None:
                 b = sub.inputs["absorption_rate"].B.getArray(readonly=True)
-                R.getDenseArray()[:] -= np.outer(b, q)
+                R.getDenseArray()[:] -= np.outer(b, q[live])
                 R.assemble()
-            # directions this subsolver does not see (a zero right-hand side on
-            # every rank: e.g. interface entries at the fluid's Dirichlet rows,
-            # 653 of the 5,982 columns of J on the default cns) have a zero
-            # solution: only the others are solved (docs/step_cost.md)
-            seen = np.zeros(m, dtype=np.int32)
-            comm.Allreduce(np.any(R.getDenseArray() != 0.0, axis=0).astype(np.int32), seen,
-                           op=MPI.MAX)
-            live = np.flatnonzero(seen)
-            has_valve = "absorption_pressure" in sub.outputs and self.problem.valve is not None
-            result = {l.field: np.zeros((len(l.transfer.rows), m)) for l in writes}
-            if has_valve:
-                result["absorption_pressure"] = np.zeros((1 if self._root() else 0, m))
-            if live.size == 0:
-                R.destroy()
-                PETSc.garbage_cleanup(comm)
-                return result
-            if live.size < m:
-                R_live = dense(n, live.size)
-                R_live.getDenseArray()[:] = R.getDenseArray()[:, live]
-                R_live.assemble()
-                R.destroy()
-                R = R_live
-            X = dense(n, live.size)
+            X = dense(n, k)
             sub.factorize().solve_block(R, X)
             for link in writes:
                 CX = C_sub[link.field].matMult(X)
