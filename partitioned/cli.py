@@ -136,12 +136,14 @@ def cmd_stability(args) -> int:
             robin.robin_weights_report(cfg, build_problem(cfg, scene), scheme, args.factors)
         return 0
     if not args.no_spectrum:
-        rows = stability.analyse(cfg, build_problem(cfg, scene), schemes=args.schemes)
+        rows = stability.analyse(cfg, build_problem(cfg, scene), schemes=args.schemes,
+                                 dense_limit=args.dense_limit or stability.DENSE_LIMIT)
         if MPI.COMM_WORLD.rank == 0:
             print(stability.write_report(rows, outdir, cfg["scene"]["name"]))
             print(f"written: {outdir}/stability.md, stability.json, stability.png, spectrum_*.csv")
     if not args.no_sweep:
-        keep = (lambda name: any(p in name for p in args.strategies)) if args.strategies else None
+        keep = ((lambda name: True) if args.strategies == ["all"] else
+                (lambda name: any(p in name for p in args.strategies)) if args.strategies else None)
         rows = sweeps.run(args.config, args.overrides, outdir, steps=args.steps,
                           max_iterations=args.max_iterations, only=args.only, strategy_filter=keep)
         if MPI.COMM_WORLD.rank == 0:
@@ -221,7 +223,12 @@ def main(argv=None) -> int:
     p.add_argument("--max-iterations", type=int, default=None,
                    help="iteration cap per step (default 500)")
     p.add_argument("--strategies", nargs="*", metavar="PATTERN",
-                   help="strategies whose name contains one of these (default: all)")
+                   help="sweep: strategies whose name contains one of these, or 'all' "
+                        "(default: the sweep's default set, partitioned/sweeps.py)")
+    p.add_argument("--dense-limit", type=int, default=None,
+                   help="spectrum: largest interface size whose whole spectrum is computed "
+                        "densely; above it the dominant eigenvalue only (default: "
+                        "partitioned.stability.DENSE_LIMIT)")
     p.add_argument("--only", nargs="*", metavar="PARAMETER",
                    help="cases whose parameter label contains one of these (e.g. nu c dt)")
     p.add_argument("--output", help="directory (default: <output.directory>/stability)")

@@ -28,6 +28,12 @@ import numpy as np
 #: probe size per field kind, near each field's typical magnitude: the map is
 #: affine, so any size is exact up to round-off, which this keeps small.
 PROBE_SIZE = {"pressure": 1.0, "velocity": 1e-6, "force": 1e-6, "flow_rate": 1e-9}
+#: largest interface size whose whole spectrum :func:`analyse` computes
+#: densely by default: J (n² doubles) and LAPACK's eig (~10 n³ flops) cost
+#: 0.3 GB and ~2 min at n = 6000 on this project's machine (cns serial
+#: Dirichlet-Neumann, 5,979 values: 134 s); twice n costs 4x the memory and
+#: 8x the time. Above it only the dominant eigenvalue is estimated.
+DENSE_LIMIT = 6000
 
 
 class Sweep:
@@ -134,11 +140,15 @@ def transmission_variants(cfg: dict) -> list:
     return out
 
 
-def analyse(cfg: dict, problem, schemes=("serial", "parallel"), transmissions=None) -> list:
+def analyse(cfg: dict, problem, schemes=("serial", "parallel"), transmissions=None,
+            dense_limit: int = DENSE_LIMIT) -> list:
     """The interface spectrum of every transmission x scheme: one dict per
     pair with the eigenvalues (rank 0; None elsewhere), the dominant one, the
     spectral radius, the largest stable and the best constant omega with its
-    contraction, and the seconds spent."""
+    contraction, and the seconds spent. A pair whose interface vector is
+    longer than ``dense_limit`` gets only its dominant eigenvalue (power
+    iteration, one process; ``eigenvalues`` holds just that one), and the
+    row says so in ``method``."""
     from partitioned import compare
     from partitioned.timeloop import make_solver
     comm = problem.comm
@@ -156,20 +166,32 @@ def analyse(cfg: dict, problem, schemes=("serial", "parallel"), transmissions=No
                     print(f"{label}/{scheme}: not analysed: {exc}")
                 initial.restore()
                 continue
-            J, sizes = interface_jacobian(solver, tcfg["time"]["dt"])
-            t_build = _time.perf_counter() - t0
-            row = {"transmission": label, "scheme": scheme, "size": int(sum(sizes.values())),
-                   "fields": sizes, "eigenvalues": None}
-            if comm.rank == 0:
-                lam = np.linalg.eigvals(J)
+            size = comm.allreduce(solver.scheme.layout.size)
+            dense = size <= dense_limit
+            if not dense and comm.size > 1:
+                if comm.rank == 0:
+                    print(f"{label}/{scheme}: not analysed: {size} interface values > dense limit "
+                          f"{dense_limit}, and the power iteration runs on one process only")
+                initial.restore()
+                continue
+            if dense:
+                J, sizes = interface_jacobian(solver, tcfg["time"]["dt"])
+                lam = np.linalg.eigvals(J) if comm.rank == 0 else None
                 del J
+                method = "dense"
+            else:
+                sizes = dict(solver.scheme.layout.sizes)
+                lam = np.array([dominant_eigenvalue(solver, tcfg["time"]["dt"])])
+                method = f"power iteration ({size} > dense limit {dense_limit})"
+            row = {"transmission": label, "scheme": scheme, "size": size, "fields": sizes,
+                   "eigenvalues": None, "method": method}
+            if comm.rank == 0:
                 k = int(np.argmax(np.abs(lam)))
                 w_max = largest_stable_omega(lam)
                 w_best, rho_best = best_omega(lam)
                 row.update(eigenvalues=lam, dominant=complex(lam[k]), spectral_radius=float(abs(lam[k])),
                            omega_max=w_max, omega_best=w_best, contraction_best=rho_best,
                            min_real=float(lam.real.min()), max_real=float(lam.real.max()))
-            row["seconds_jacobian"] = t_build
             row["seconds_total"] = _time.perf_counter() - t0
             rows.append(row)
             initial.restore()
@@ -193,8 +215,11 @@ def plot_spectra(rows, path: Path, title: str):
     fig, axes = plt.subplots(2, n, figsize=(4.6 * n, 8.4), squeeze=False)
     for j, r in enumerate(rows):
         lam = r["eigenvalues"]
+        dense = r.get("method", "dense") == "dense"
+        what = f"eigenvalues of J ({lam.size})" if dense else "dominant eigenvalue (power iteration)"
         for i, ax in enumerate(axes[:, j]):
-            ax.plot(lam.real, lam.imag, ".", ms=3, color="C0", label=f"eigenvalues of J ({lam.size})")
+            ax.plot(lam.real, lam.imag, "." if dense else "o", ms=3 if dense else 6, color="C0",
+                    label=what)
             ax.axvline(1.0, color="0.6", lw=0.8, ls=":")
             _disc(ax, 1.0, color="k", lw=1.0, ls="--", label="ω = 1 (plain iteration)")
             if r["omega_max"] > 0:
@@ -218,7 +243,9 @@ def plot_spectra(rows, path: Path, title: str):
                 ax.set_aspect("equal")
                 inside = int(np.sum(np.abs(lam) < 1.0))
                 ax.set_title(f"zoom: {inside} of {lam.size} inside the unit disc; best ω "
-                             f"{r['omega_best']:.3g} contracts by {r['contraction_best']:.6f}", fontsize=8)
+                             f"{r['omega_best']:.3g} contracts by {r['contraction_best']:.6f}"
+                             if dense else f"zoom: {r['size']} values, whole spectrum not computed",
+                             fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -236,17 +263,19 @@ def write_report(rows, outdir: Path, title: str) -> str:
              "Eigenvalues λ of the Jacobian J of one coupling sweep (the same in every step). "
              "Constant relaxation ω converges iff every λ lies in the disc |1 + ω(λ − 1)| < 1; "
              "the plain iteration (ω = 1) iff every |λ| < 1. Interface Newton solves with I − J "
-             "and converges in one update whatever the spectrum.", "",
+             "and converges in one update whatever the spectrum. Where the interface vector is longer "
+             "than the dense limit, only the dominant λ is estimated (power iteration): ω bounds "
+             "from it are upper bounds, and the Re λ range is that one value.", "",
              "| transmission | scheme | size | dominant λ | spectral radius | Re λ range | "
-             "largest stable ω | best ω | its contraction | J + eig [s] |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "largest stable ω | best ω | its contraction | how | seconds |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     summary = []
     for r in rows:
         d = r["dominant"]
         lines.append(f"| {r['transmission']} | {r['scheme']} | {r['size']} | {d.real:.4g}{d.imag:+.3g}i | "
                      f"{r['spectral_radius']:.4g} | [{r['min_real']:.4g}, {r['max_real']:.4g}] | "
                      f"{r['omega_max']:.3g} | {r['omega_best']:.3g} | {r['contraction_best']:.6f} | "
-                     f"{r['seconds_total']:.1f} |")
+                     f"{r.get('method', 'dense')} | {r['seconds_total']:.1f} |")
         name = f"spectrum_{r['transmission']}_{r['scheme']}.csv"
         np.savetxt(outdir / name, np.column_stack([r["eigenvalues"].real, r["eigenvalues"].imag]),
                    delimiter=",", header="re,im", comments="")

@@ -57,6 +57,29 @@ DEFAULT_STEPS = 3
 #: (28 cases x every strategy), printed in every row and the figure; a
 #: strategy that needs more is reported as not converged at the cap
 DEFAULT_MAX_ITERATIONS = 500
+#: the default strategy set, (scheme, acceleration, transmission on every
+#: interface): one of each family, each the best of its family in the study
+#: on the default cns (docs/study.md) -- the textbook baseline (constant
+#: relaxation, Dirichlet-Neumann), the best classical one (Aitken with Robin
+#: transmission), the best quasi-Newton (IQN-ILS, whole memory,
+#: Dirichlet-Neumann) and the exact one (assembled interface Newton,
+#: Dirichlet-Neumann). Every strategy costs up to a minute of CPU per case on
+#: cns (28 cases): all 56 would take a day; ``--strategies all`` runs them.
+DEFAULT_STRATEGIES = (("serial", "constant", "dirichlet-neumann"),
+                      ("serial", "aitken", "robin"),
+                      ("serial", "iqn-ils", "dirichlet-neumann"),
+                      ("serial", "interface-newton[assembled]", "dirichlet-neumann"))
+
+
+def in_default_set(strategy: dict) -> bool:
+    """Whether ``strategy`` (one of :func:`partitioned.study.strategies`) is
+    in :data:`DEFAULT_STRATEGIES`."""
+    sol = strategy["solver"]
+    acc = sol["acceleration"]
+    label = acc["type"] + "".join(f"[{v}]" for k, v in acc.items() if k != "type")
+    transmission = set(sol.get("transmission", {}).values()) or {"dirichlet-neumann"}
+    return any(sol["scheme"] == s and label == a and transmission == {t}
+               for s, a, t in DEFAULT_STRATEGIES)
 
 
 def _get(cfg, dotted):
@@ -150,19 +173,29 @@ def _spectral_key(strategy) -> tuple:
 
 
 def run_case(base_path, base_overrides, case, strategies, steps=DEFAULT_STEPS,
-             max_iterations=None, spectra=True, progress=print) -> list[dict]:
-    """Rows of one case: the monolithic solve, then every strategy."""
+             max_iterations=None, spectra=True, progress=print, done=None) -> list[dict]:
+    """Rows of one case: the monolithic solve, then every strategy. A strategy
+    whose acceleration type is not the config's gets, besides whole memory,
+    ``study.OMEGA_FRACTION`` x the largest stable constant factor of its
+    transmission's dominant eigenvalue as relaxation factor (as in the study).
+    ``done``: {config: rows} of the cases run so far; a case whose config is
+    one of them (the scene's own value of each parameter) reuses its rows."""
     from partitioned import compare
     from partitioned.problem_builder import build_problem
     from partitioned.config import ConfigError
     from partitioned.scene import Scene
-    from partitioned.study import strategy_config
+    from partitioned.study import OMEGA_FRACTION, strategy_config
     base = {"parameter": case["parameter"], "value": f"{case['value']:.6g}"}
     try:
         cfg = _case_config(base_path, base_overrides, case, steps)
     except ConfigError as exc:  # e.g. an injection on a scene without its region
         return [{**base, "method": "(all)", "status": f"not applicable: {exc}"}]
     cap = max_iterations or DEFAULT_MAX_ITERATIONS
+    case_key = repr(cfg)
+    if done is not None and case_key in done:
+        progress(f"{case['parameter']} = {base['value']}: the scene's value, rows of an "
+                 f"earlier case with the same configuration")
+        return [{**r, **base} for r in done[case_key]]
     t0 = _time.perf_counter()
     problem = build_problem(cfg, Scene.from_config(cfg))
     initial = compare.InitialState(problem)
@@ -177,7 +210,9 @@ def run_case(base_path, base_overrides, case, strategies, steps=DEFAULT_STEPS,
         key = _spectral_key(strategy)
         if spectra and key not in spectra_done:
             spectra_done[key] = _spectrum(cfg, problem, initial, strategy)
-        pcfg = strategy_config(cfg, strategy, max_iterations=cap)
+        w_max = spectra_done.get(key, {}).get("omega_max")
+        pcfg = strategy_config(cfg, strategy, max_iterations=cap,
+                               omega=OMEGA_FRACTION * w_max if w_max else None)
         rec = compare.run_method(pcfg, problem, initial, steps)
         its = rec.iterations or [0]
         row = {**base, "method": strategy["name"], "converged": not rec.error,
@@ -193,6 +228,8 @@ def run_case(base_path, base_overrides, case, strategies, steps=DEFAULT_STEPS,
         progress(f"  {strategy['name']}: {row['status'][:140]} "
                  f"(its {row['mean_iterations']:.1f}/{row['max_iterations']})")
         rows.append(row)
+    if done is not None:
+        done[case_key] = rows
     return rows
 
 
@@ -206,10 +243,12 @@ def run(config_path, overrides, outdir: Path, steps=DEFAULT_STEPS, max_iteration
     say = progress if comm.rank == 0 else (lambda *a, **k: None)
     outdir = Path(outdir)
     cfg = load_config(config_path, overrides)
-    strats = [s for s in strategies(cfg) if strategy_filter is None or strategy_filter(s["name"])]
-    rows = []
+    strats = [s for s in strategies(cfg) if
+              (in_default_set(s) if strategy_filter is None else strategy_filter(s["name"]))]
+    rows, done = [], {}
     for case in cases(cfg, only):
-        rows += run_case(config_path, overrides, case, strats, steps, max_iterations, spectra, say)
+        rows += run_case(config_path, overrides, case, strats, steps, max_iterations, spectra, say,
+                         done)
         if comm.rank == 0:
             write(rows, outdir, cfg, steps)
     if comm.rank == 0:

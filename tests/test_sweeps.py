@@ -92,3 +92,29 @@ def test_sweep_covers_the_issue_values():
     assert got["dt [s]"] == [1e-4, 1.25e-2, 1e-1]
     assert got["gamma"] == [1e-3, 1.0, 1e3]
     assert "injection 50 mL/min" in got
+
+
+def test_spectrum_above_the_dense_limit_is_the_dominant_eigenvalue(tmp_path):
+    """An interface longer than the dense limit gets only its dominant
+    eigenvalue, by power iteration, and the report says so; on the box (serial,
+    Dirichlet-Neumann, seed's parameters) it equals the dense spectrum's
+    dominant eigenvalue to 1e-6 relative (the bound of
+    test_newton.test_stability_subcommand_reports_the_spectrum: 40 power
+    steps on a gap |lambda_2/lambda_1| < 0.5)."""
+    import json
+
+    from partitioned.cli import main
+    box = "configs/fluid_porous_box.toml"
+    rows = {}
+    for limit in (1, 100_000):
+        out = tmp_path / str(limit)
+        assert main(["stability", box, "--no-sweep", "--schemes", "serial", "--dense-limit",
+                     str(limit), "--output", str(out)]) == 0
+        rows[limit] = json.loads((out / "stability.json").read_text())[0]
+    power, dense = rows[1], rows[100_000]
+    assert dense["method"] == "dense"
+    assert power["method"].startswith("power iteration") and "dense limit 1" in power["method"]
+    assert power["size"] == dense["size"] > 1
+    lam_p, lam_d = complex(power["dominant"]), complex(dense["dominant"])
+    assert abs(lam_p - lam_d) <= 1e-6 * abs(lam_d), (lam_p, lam_d)
+    assert "power iteration" in (tmp_path / "1" / "stability.md").read_text()
