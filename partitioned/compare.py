@@ -98,7 +98,12 @@ def run_method(cfg: dict, problem, initial: InitialState, steps: int | None = No
     rec = RunRecord(method_name(cfg))
     times = steps_of(cfg)[:steps]
     t0 = _time.perf_counter()
-    solver = make_solver(cfg, problem, outdir)
+    try:
+        solver = make_solver(cfg, problem, outdir)
+    except ValueError as exc:  # e.g. a Robin weight undefined for these parameters
+        rec.error = f"not set up: {type(exc).__name__}: {exc}"
+        rec.failed_iterations = 0
+        return rec
     rec.setup_time = _time.perf_counter() - t0
     hook_time = 0.0
     t0 = _time.perf_counter()

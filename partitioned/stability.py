@@ -20,6 +20,7 @@ prints and plots it (``partitioned stability CONFIG``).
 from __future__ import annotations
 
 import json
+import math
 import time as _time
 from pathlib import Path
 
@@ -188,7 +189,8 @@ def analyse(cfg: dict, problem, schemes=("serial", "parallel"), transmissions=No
             if comm.rank == 0:
                 k = int(np.argmax(np.abs(lam)))
                 w_max = largest_stable_omega(lam)
-                w_best, rho_best = best_omega(lam)
+                # the best omega needs the whole spectrum
+                w_best, rho_best = best_omega(lam) if dense else (math.nan, math.nan)
                 row.update(eigenvalues=lam, dominant=complex(lam[k]), spectral_radius=float(abs(lam[k])),
                            omega_max=w_max, omega_best=w_best, contraction_best=rho_best,
                            min_real=float(lam.real.min()), max_real=float(lam.real.max()))

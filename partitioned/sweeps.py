@@ -273,6 +273,8 @@ def _short(row) -> str:
         return "max" + at
     if s.startswith("not applicable"):
         return "n/a"
+    if s.startswith("not set up"):
+        return "setup"
     return "fail"
 
 
@@ -280,7 +282,8 @@ def plot(rows, png: Path, title: str):
     """Cases (parameter = value) × methods; colour = mean iterations per
     step (log scale), failures in red with their kind (div = diverged,
     max = iteration cap reached, with @step.iteration where it happened,
-    fail = other error, n/a = not applicable);
+    setup = the strategy cannot be set up for these parameters, fail = other
+    error, n/a = not applicable);
     the text in each cell is mean/max iterations."""
     import matplotlib
     matplotlib.use("Agg")
@@ -319,7 +322,7 @@ def plot(rows, png: Path, title: str):
     ax.set_ylim(len(case_keys) - 0.5, -0.5)
     fig.colorbar(im, ax=ax, label="mean coupling iterations per step")
     ax.set_title(title + "\nred: div = diverged, max = iteration cap reached (@step.iteration), "
-                 "fail = other error, n/a = not applicable; text: mean/max iterations", fontsize=8)
+                 "setup = cannot be set up, fail = other error, n/a = not applicable; text: mean/max iterations", fontsize=8)
     fig.tight_layout()
     fig.savefig(png, dpi=120)
     plt.close(fig)
