@@ -173,10 +173,12 @@ def not_by_default(strategy: dict) -> str:
                 "(11,211 values on cns): no quasi-Newton variant converged in 1000 iterations "
                 "of the first step (docs/study.md), interface Newton needs a J of 4x the size")
     acc = sol.get("acceleration", {})
-    if acc.get("type") == "iqn-imvj" and acc.get("restart") == "none":
-        return ("IQN-IMVJ without restart: an explicit n x n inverse Jacobian (n = 5,979 on "
-                "cns: peak RSS 1.6 GB) and, with every column kept, the iterations of IQN-ILS "
-                "(docs/quasi_newton.md); IQN-IMVJ[RS-LS] stands for IQN-IMVJ")
+    if acc.get("type") == "iqn-imvj":
+        return ("IQN-IMVJ: the iterations of IQN-ILS at a higher cost per iteration; in the "
+                "full study on cns (docs/study.md) RS-LS went over the 200 s CPU budget at its "
+                "first tolerance (Dirichlet-Neumann: 46 of 160 steps, Robin: 119), and without "
+                "restart it carries an explicit n x n inverse Jacobian (n = 5,979: peak RSS "
+                "1.6 GB); IQN-ILS stands for the quasi-Newton family")
     choices = {v for v in sol.get("transmission", {}).values() if isinstance(v, str)}
     if len(choices) > 1:
         return ("mixed transmission (Robin on one interface only): its spectral radius lies "
