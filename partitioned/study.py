@@ -109,6 +109,14 @@ WHOLE_MEMORY = {"reuse": 1000, "max_columns": 5000, "filter_threshold": 1e-8,
 #: of the largest stable constant factor of the interface map's dominant
 #: eigenvalue (power iteration, one process; under MPI: the config's values)
 OMEGA_FRACTION = 0.9
+
+
+def relaxation_factor(omega_max: float) -> float | None:
+    """``OMEGA_FRACTION`` x ``omega_max`` (the largest stable constant factor
+    of the dominant eigenvalue), at most 1, the plain iteration: a dominant
+    eigenvalue near 1 allows far more, which the other eigenvalues need not;
+    None where no constant factor converges (omega_max = 0)."""
+    return min(OMEGA_FRACTION * omega_max, 1.0) if omega_max > 0 else None
 #: quantities of interest: label -> recorded quantity
 QOIS = {"flow_FM": "fluid.flow_rate_foramen_magnum", "flow_C2": "fluid.flow_rate_level_C2",
         "ICP": "poroelastic.icp", "cord_C2": "poroelastic.displacement_C2"}
@@ -630,9 +638,9 @@ class Study:
             lam = stability.dominant_eigenvalue(make_solver(pcfg, problem, None),
                                                 steps_of_first(cfg))
             initial.restore()
-            w = min(OMEGA_FRACTION * stability.largest_stable_omega([lam]), 1.0)
-            self.omegas[key] = (w if w > 0 else None, lam)
-            self.progress(f"  {'/'.join(key)}: dominant eigenvalue {lam:.4g}, omega {w:.3g} "
+            w = relaxation_factor(stability.largest_stable_omega([lam]))
+            self.omegas[key] = (w, lam)
+            self.progress(f"  {'/'.join(key)}: dominant eigenvalue {lam:.4g}, omega {w or 0:.3g} "
                           f"({_time.perf_counter() - t0:.1f} s)")
         return self.omegas[key][0]
 

@@ -176,15 +176,15 @@ def run_case(base_path, base_overrides, case, strategies, steps=DEFAULT_STEPS,
              max_iterations=None, spectra=True, progress=print, done=None) -> list[dict]:
     """Rows of one case: the monolithic solve, then every strategy. A strategy
     whose acceleration type is not the config's gets, besides whole memory,
-    ``study.OMEGA_FRACTION`` x the largest stable constant factor of its
-    transmission's dominant eigenvalue as relaxation factor (as in the study).
+    :func:`partitioned.study.relaxation_factor` of its transmission's
+    dominant eigenvalue as relaxation factor (as in the study).
     ``done``: {config: rows} of the cases run so far; a case whose config is
     one of them (the scene's own value of each parameter) reuses its rows."""
     from partitioned import compare
     from partitioned.problem_builder import build_problem
     from partitioned.config import ConfigError
     from partitioned.scene import Scene
-    from partitioned.study import OMEGA_FRACTION, strategy_config
+    from partitioned.study import relaxation_factor, strategy_config
     base = {"parameter": case["parameter"], "value": f"{case['value']:.6g}"}
     try:
         cfg = _case_config(base_path, base_overrides, case, steps)
@@ -211,9 +211,13 @@ def run_case(base_path, base_overrides, case, strategies, steps=DEFAULT_STEPS,
         if spectra and key not in spectra_done:
             spectra_done[key] = _spectrum(cfg, problem, initial, strategy)
         w_max = spectra_done.get(key, {}).get("omega_max")
-        pcfg = strategy_config(cfg, strategy, max_iterations=cap,
-                               omega=OMEGA_FRACTION * w_max if w_max else None)
-        rec = compare.run_method(pcfg, problem, initial, steps)
+        try:
+            pcfg = strategy_config(cfg, strategy, max_iterations=cap,
+                                   omega=relaxation_factor(w_max) if w_max else None)
+        except ConfigError as exc:
+            rec = compare.RunRecord(strategy["name"], error=f"not set up: ConfigError: {exc}")
+        else:
+            rec = compare.run_method(pcfg, problem, initial, steps)
         its = rec.iterations or [0]
         row = {**base, "method": strategy["name"], "converged": not rec.error,
                "steps_done": len(rec.iterations),
