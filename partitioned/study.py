@@ -109,6 +109,14 @@ WHOLE_MEMORY = {"reuse": 1000, "max_columns": 5000, "filter_threshold": 1e-8,
 #: of the largest stable constant factor of the interface map's dominant
 #: eigenvalue (power iteration, one process; under MPI: the config's values)
 OMEGA_FRACTION = 0.9
+
+
+def relaxation_factor(omega_max: float) -> float | None:
+    """``OMEGA_FRACTION`` x ``omega_max`` (the largest stable constant factor
+    of the dominant eigenvalue), at most 1, the plain iteration: a dominant
+    eigenvalue near 1 allows far more, which the other eigenvalues need not;
+    None where no constant factor converges (omega_max = 0)."""
+    return min(OMEGA_FRACTION * omega_max, 1.0) if omega_max > 0 else None
 #: quantities of interest: label -> recorded quantity
 QOIS = {"flow_FM": "fluid.flow_rate_foramen_magnum", "flow_C2": "fluid.flow_rate_level_C2",
         "ICP": "poroelastic.icp", "cord_C2": "poroelastic.displacement_C2"}
@@ -173,10 +181,12 @@ def not_by_default(strategy: dict) -> str:
                 "(11,211 values on cns): no quasi-Newton variant converged in 1000 iterations "
                 "of the first step (docs/study.md), interface Newton needs a J of 4x the size")
     acc = sol.get("acceleration", {})
-    if acc.get("type") == "iqn-imvj" and acc.get("restart") == "none":
-        return ("IQN-IMVJ without restart: an explicit n x n inverse Jacobian (n = 5,979 on "
-                "cns: peak RSS 1.6 GB) and, with every column kept, the iterations of IQN-ILS "
-                "(docs/quasi_newton.md); IQN-IMVJ[RS-LS] stands for IQN-IMVJ")
+    if acc.get("type") == "iqn-imvj":
+        return ("IQN-IMVJ: the iterations of IQN-ILS at a higher cost per iteration; in the "
+                "full study on cns (docs/study.md) RS-LS went over the 200 s CPU budget at its "
+                "first tolerance (Dirichlet-Neumann: 46 of 160 steps, Robin: 119), and without "
+                "restart it carries an explicit n x n inverse Jacobian (n = 5,979: peak RSS "
+                "1.6 GB); IQN-ILS stands for the quasi-Newton family")
     choices = {v for v in sol.get("transmission", {}).values() if isinstance(v, str)}
     if len(choices) > 1:
         return ("mixed transmission (Robin on one interface only): its spectral radius lies "
@@ -628,9 +638,9 @@ class Study:
             lam = stability.dominant_eigenvalue(make_solver(pcfg, problem, None),
                                                 steps_of_first(cfg))
             initial.restore()
-            w = min(OMEGA_FRACTION * stability.largest_stable_omega([lam]), 1.0)
-            self.omegas[key] = (w if w > 0 else None, lam)
-            self.progress(f"  {'/'.join(key)}: dominant eigenvalue {lam:.4g}, omega {w:.3g} "
+            w = relaxation_factor(stability.largest_stable_omega([lam]))
+            self.omegas[key] = (w, lam)
+            self.progress(f"  {'/'.join(key)}: dominant eigenvalue {lam:.4g}, omega {w or 0:.3g} "
                           f"({_time.perf_counter() - t0:.1f} s)")
         return self.omegas[key][0]
 
