@@ -115,7 +115,7 @@ class PartitionedSolver:
         # the received entries B_k depends on at all (a nonzero column): a
         # direction that is zero on all of them has a zero right-hand side and
         # so a zero solution, and is not solved for (e.g. the interface entries
-        # at the fluid's Dirichlet rows: 653 of the 5,982 columns of J on the
+        # at the fluid's Dirichlet rows: 653 of the 5,979 columns of J on the
         # default cns; docs/step_cost.md)
         seen = {}
         for field, B in B_sub.items():
