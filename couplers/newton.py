@@ -38,6 +38,20 @@ directions at once. Two ways of using it (``jacobian``):
   pairs join the store (up to ``max_recycled`` pairs). The store is part of
   the restart state.
 
+Memory of the matrix-free variant (``krylov_memory_mb``, per process): the
+store, the GMRES basis and the transient arrays of one store update are
+bounded by a plan fixed when the scheme is attached (:func:`krylov_plan`,
+before the time loop): the GMRES restart length ``m`` gets at most half the
+limit (``m = gmres_max_iterations`` if that fits: no restart), the store the
+rest (``max_recycled`` pairs if they fit). A smaller limit therefore first
+restarts GMRES (same answer to the same target, more products) and stops
+recycling when the store is full (later steps then run GMRES again); a limit
+that cannot hold a GMRES cycle of ``min(30, gmres_max_iterations)`` (PETSc's
+default restart) is refused with the sizes. The products are written
+straight into the store's free columns (no per-product Python copies, no
+copy of the store when it grows); the store's arrays are allocated once,
+empty, so only the columns in use are resident.
+
 Target of each linear solve: after the update the coupling residual is the
 linear solve's residual (the map is affine), so it is solved until every
 field's residual is below ``newton_margin`` (0.1) × its convergence
@@ -75,6 +89,56 @@ JACOBIANS = ("assembled", "matrix-free")
 NEWTON_MARGIN = 0.1
 
 
+#: the smallest GMRES restart length a memory limit must allow (PETSc's default)
+MIN_RESTART = 30
+
+
+def krylov_bytes(n, N, restart, capacity, max_iterations):
+    """Peak bytes of the matrix-free variant on one process (the model that
+    :func:`krylov_plan` bounds): the store (``Z``, ``Q``: ``2 n capacity``
+    doubles) plus the larger of the GMRES cycle (PETSc's ``restart + 3``
+    basis vectors, rhs and solution, two Hessenberg matrices) and a store
+    update (at most ``min(capacity, max_iterations + 1)`` new pairs, about three
+    transient copies of them on rank 0: the QR copy or MPI gather (``N``
+    rows), the orthonormalised block and its second pass). ``n``: local
+    interface rows, ``N``: global."""
+    cycle = 8 * n * (restart + 5) + 16 * (restart + 2) * (restart + 1)
+    update = 24 * N * min(capacity, max_iterations + 1)
+    return 16 * n * capacity + max(cycle, update)
+
+
+def krylov_plan(n, N, memory_mb, max_iterations, max_recycled):
+    """(restart, capacity): the GMRES restart length (at most half of
+    ``memory_mb``, ``max_iterations`` if it fits) and the store's pair
+    capacity (the rest, at most ``max_recycled``; 0: no recycling) so that
+    :func:`krylov_bytes` stays under ``memory_mb`` MiB. Raises ValueError
+    (naming the sizes) when not even a cycle of ``MIN_RESTART`` fits."""
+    limit = memory_mb * 2.0 ** 20
+    m_max = max(1, min(max_iterations, N + 1))
+    m_min = min(MIN_RESTART, m_max)
+
+    def cycle(m):
+        return krylov_bytes(n, N, m, 0, max_iterations)
+
+    if cycle(m_min) > limit / 2:
+        raise ValueError(
+            f"interface-newton: krylov_memory_mb = {memory_mb:g} MiB cannot hold one GMRES "
+            f"cycle of {m_min} Krylov vectors of the interface ({N} values, {n} on this "
+            f"process): that needs {2 * cycle(m_min) / 2 ** 20:.0f} MiB (twice the cycle's "
+            f"{cycle(m_min) / 2 ** 20:.1f} MiB; the other half is the recycled store)")
+    lo, hi = m_min, m_max                 # largest restart whose cycle fits in half
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        lo, hi = (mid, hi) if cycle(mid) <= limit / 2 else (lo, mid - 1)
+    restart = lo
+    lo, hi = 0, max_recycled              # largest store that fits in the rest
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        ok = krylov_bytes(n, N, restart, mid, max_iterations) <= limit
+        lo, hi = (mid, hi) if ok else (lo, mid - 1)
+    return restart, lo
+
+
 def _max():
     from mpi4py import MPI
     return MPI.MAX
@@ -99,8 +163,8 @@ def assemble_jacobian(scheme, scale, block_size: int = 400):
     return J
 
 
-def _gmres_solver(A, comm, atol, maxit):
-    """Unrestarted, unpreconditioned GMRES on ``A`` to the absolute residual
+def _gmres_solver(A, comm, atol, maxit, restart):
+    """Unpreconditioned GMRES(``restart``) on ``A`` to the absolute residual
     ``atol`` (no relative test) in at most ``maxit`` iterations."""
     from petsc4py import PETSc
     ksp = PETSc.KSP().create(comm)
@@ -114,7 +178,7 @@ def _gmres_solver(A, comm, atol, maxit):
     ksp.setOptionsPrefix("interface_newton_")
     ksp.setFromOptions()
     opts.delValue(key)
-    ksp.setGMRESRestart(maxit)
+    ksp.setGMRESRestart(restart)
     ksp.getPC().setType("none")
     ksp.setTolerances(rtol=1e-300, atol=atol, divtol=1e300, max_it=maxit)
     return ksp
@@ -130,9 +194,12 @@ class InterfaceNewton(Acceleration):
         the memory of the participants' multi-right-hand-side solves).
     gmres_rtol: relative tolerance of GMRES (a floor below the absolute
         target derived from the coupling thresholds).
-    gmres_max_iterations: Krylov iterations per update (no restart: GMRES
-        is then the minimal-residual method over the whole space).
+    gmres_max_iterations: Krylov iterations per update (no restart if
+        ``krylov_memory_mb`` allows: GMRES is then the minimal-residual method
+        over the whole space).
     max_recycled: cap on the recycled pairs of the matrix-free variant.
+    krylov_memory_mb: matrix-free: limit [MiB per process] on the recycled
+        store, the GMRES basis and the store updates (:func:`krylov_plan`).
 
     No defaults here: they live in the config schema
     (``ACCELERATION_SCHEMA["interface-newton"]`` in ``partitioned/config.py``).
@@ -140,7 +207,8 @@ class InterfaceNewton(Acceleration):
 
     type_name = "interface-newton"
 
-    def __init__(self, *, jacobian, block_size, gmres_rtol, gmres_max_iterations, max_recycled):
+    def __init__(self, *, jacobian, block_size, gmres_rtol, gmres_max_iterations, max_recycled,
+                 krylov_memory_mb):
         super().__init__(scaling="none")
         if jacobian not in JACOBIANS:
             raise ValueError(f"jacobian must be one of {JACOBIANS}, not {jacobian!r}")
@@ -148,14 +216,19 @@ class InterfaceNewton(Acceleration):
             raise ValueError("block_size, gmres_max_iterations and max_recycled must be >= 1")
         if not 0 < gmres_rtol < 1:
             raise ValueError("gmres_rtol must lie in (0, 1)")
+        if not krylov_memory_mb > 0:
+            raise ValueError("krylov_memory_mb must be > 0")
         self.jacobian = jacobian
         self.block_size = int(block_size)
         self.gmres_rtol = float(gmres_rtol)
         self.gmres_max_iterations = int(gmres_max_iterations)
         self.max_recycled = int(max_recycled)
+        self.krylov_memory_mb = float(krylov_memory_mb)
+        self.gmres_restart = None   # matrix-free: (restart, store capacity) planned at attach
+        self.store_capacity = None
         self.scheme = None
         self._factors = {}        # assembled: linearisation key -> LU of I - J (rank 0)
-        self._stores = {}         # matrix-free: key -> {"Z", "Q"} (scaled, local rows)
+        self._stores = {}         # matrix-free: key -> {"Z", "Q", "k"} (scaled, local rows)
         self.step_setup_time = 0.0
         self.setup_time = 0.0     # whole run
         self._last_used = 0
@@ -172,6 +245,10 @@ class InterfaceNewton(Acceleration):
             raise ValueError(f"interface-newton needs every participant's homogeneous "
                              f"(linear) pass; missing for {missing}")
         self.scheme = scheme
+        if self.jacobian == "matrix-free":   # before the time loop: refuse a limit that cannot work
+            self.gmres_restart, self.store_capacity = krylov_plan(
+                self.layout.size, self._rows.total, self.krylov_memory_mb,
+                self.gmres_max_iterations, self.max_recycled)
 
     def begin_step(self):
         super().begin_step()
@@ -261,61 +338,67 @@ class InterfaceNewton(Acceleration):
 
     # -------------------------------------------------------- matrix-free
     def _store(self, key):
+        """The store of ``key``: ``Q``, ``Z`` of ``store_capacity`` columns
+        (Fortran order, allocated empty: only the first ``k`` columns, the
+        pairs, and the raw pairs of the running update are ever touched) and
+        one spare column for GMRES's solution when the store is full."""
         if key not in self._stores:
-            self._stores[key] = {"Z": np.zeros((self.layout.size, 0)),
-                                 "Q": np.zeros((self.layout.size, 0))}
+            shape = (self.layout.size, self.store_capacity + 1)
+            self._stores[key] = {"Z": np.empty(shape, order="F"),
+                                 "Q": np.empty(shape, order="F"), "k": 0}
         return self._stores[key]
 
     def _dots(self, A, B):
         return self.reducer.sum(A.T @ B) if A.size and B.size else np.zeros((A.shape[1], B.shape[1]))
 
-    def _append(self, st, Z, AZ):
-        """Add pairs (Z, AZ = (I - J) Z) to the store: AZ orthonormalised against
-        the store (block Gram-Schmidt, twice) and within itself (pivoted QR on
-        rank 0), Z transformed alike; numerically dependent pairs are dropped.
-        Returns the number of pairs dropped."""
-        if Z.shape[1] == 0:
-            return 0
-        room = self.max_recycled - st["Q"].shape[1]
-        if room <= 0:
-            return Z.shape[1]
-        Q = st["Q"]
+    def _append(self, st, p):
+        """Add the ``p`` raw pairs ``(z, (I - J) z)`` held in the store's columns
+        ``k .. k + p - 1`` to the store: orthonormalised against it (block
+        Gram-Schmidt, twice) and within themselves (pivoted QR on rank 0), in
+        place; numerically dependent pairs are dropped. Returns their number."""
+        k = st["k"]
+        if k >= self.store_capacity:   # full: e's pair sat in the spare column
+            return p
+        Qk, Zk = st["Q"][:, :k], st["Z"][:, :k]
+        AZ, Z = st["Q"][:, k:k + p], st["Z"][:, k:k + p]
         for _ in range(2):
-            H = self._dots(Q, AZ)
-            AZ = AZ - Q @ H
-            Z = Z - st["Z"] @ H
-        R, perm = self._independent_columns(AZ, room)
-        if len(perm):
-            Qn, Zn = self._orthonormalised(AZ[:, perm], Z[:, perm], R)
-            st["Q"] = np.hstack([st["Q"], Qn])
-            st["Z"] = np.hstack([st["Z"], Zn])
-        return Z.shape[1] - len(perm)
+            H = self._dots(Qk, AZ)
+            AZ -= Qk @ H
+            Z -= Zk @ H
+        R, perm = self._independent_columns(AZ)
+        j = len(perm)
+        if j:
+            self._orthonormalise(AZ, Z, R, perm)
+        st["k"] = k + j
+        return p - j
 
-    def _independent_columns(self, A, room):
-        """(R, perm): at most ``room`` numerically independent columns ``perm`` of
-        the distributed ``A`` and the R of their pivoted QR (rank 0, broadcast)."""
+    def _independent_columns(self, A):
+        """(R, perm): the numerically independent columns ``perm`` of the
+        distributed ``A`` and the R of their pivoted QR (rank 0, broadcast)."""
         from scipy.linalg import qr
         g = self._rows.gather(A)
         info = None
         if g is not None:
-            _, R, perm = qr(g, mode="economic", pivoting=True, check_finite=False)
+            R, perm = qr(g, mode="r", pivoting=True, check_finite=False)
+            del g
             d = np.abs(np.diag(R))
             # (I - J) Z = Q then holds to ~eps cond(R) (the projections' accuracy)
             k = int(np.sum(d > 1e-10 * d[0])) if d.size and d[0] > 0 else 0
-            k = min(k, room)
-            info = (R[:k, :k], perm[:k])
+            info = (np.array(R[:k, :k]), perm[:k])
         return self._rows.bcast(info)
 
-    def _orthonormalised(self, A, Z, R):
-        """``A R⁻¹`` made orthonormal (one more Cholesky pass: X R⁻¹ loses
-        orthogonality like eps · cond(R)), and Z transformed alike."""
+    def _orthonormalise(self, A, Z, R, perm):
+        """The first ``len(perm)`` columns of ``A`` become ``A[:, perm] R⁻¹``
+        made orthonormal (one more Cholesky pass: X R⁻¹ loses orthogonality
+        like eps · cond(R)), those of ``Z`` transformed alike (in place)."""
         from scipy.linalg import solve_triangular
-        Qn = solve_triangular(R.T, A.T, lower=True, check_finite=False).T
-        Zn = solve_triangular(R.T, Z.T, lower=True, check_finite=False).T
+        j = len(perm)
+        Qn = solve_triangular(R.T, A[:, perm].T, lower=True, check_finite=False).T
         L = np.linalg.cholesky(self._dots(Qn, Qn))
-        Qn = solve_triangular(L, Qn.T, lower=True, check_finite=False).T
-        Zn = solve_triangular(L, Zn.T, lower=True, check_finite=False).T
-        return Qn, Zn
+        A[:, :j] = solve_triangular(L, Qn.T, lower=True, check_finite=False).T
+        del Qn
+        Zn = solve_triangular(R.T, Z[:, perm].T, lower=True, check_finite=False).T
+        Z[:, :j] = solve_triangular(L, Zn.T, lower=True, check_finite=False).T
 
     def _apply(self, v, w):
         """Â v = w ⊙ (I - J)(v / w) for scaled columns v: one homogeneous sweep."""
@@ -331,25 +414,27 @@ class InterfaceNewton(Acceleration):
         d = np.zeros_like(res)
         self._last_dropped = 0
         for _ in range(4):
-            c = self._dots(st["Q"], res[:, None])[:, 0]   # projected least squares
-            d += st["Z"] @ c
-            res = res - st["Q"] @ c
+            k = st["k"]
+            Q, Z = st["Q"][:, :k], st["Z"][:, :k]
+            c = self._dots(Q, res[:, None])[:, 0]   # projected least squares
+            d += Z @ c
+            res = res - Q @ c
             atol = self._target(d / w)
             if self.reducer.norm(res) <= atol:
                 break
-            e, V, AV = self._gmres(st, res, max(atol, self.gmres_rtol * self.reducer.norm(res)), w)
+            e, p = self._gmres(st, res, max(atol, self.gmres_rtol * self.reducer.norm(res)), w)
             # GMRES solved the deflated system (I - QQᵀ) Â e = res; one more sweep
             # gives Â e, and subtracting Z Qᵀ Â e cancels the part of Â e along
             # Q, so the update's residual is exactly GMRES's own
             Ae = self._apply(e[:, None], w)[:, 0]
-            h = self._dots(st["Q"], Ae[:, None])[:, 0]
-            d += e - st["Z"] @ h
-            res = res - Ae + st["Q"] @ h
-            self._last_dropped += self._append(st, np.column_stack([e, V]),
-                                               np.column_stack([Ae, AV]))
+            h = self._dots(Q, Ae[:, None])[:, 0]
+            d += e - Z @ h
+            res = res - Ae + Q @ h
+            st["Z"][:, k], st["Q"][:, k] = e, Ae    # the first pair, before GMRES's
+            self._last_dropped += self._append(st, p)
             if self.reducer.norm(res) <= self._target(d / w):
                 break
-        self._last_used = st["Q"].shape[1]
+        self._last_used = st["k"]
         return d / w
 
     def _target(self, delta):
@@ -363,22 +448,28 @@ class InterfaceNewton(Acceleration):
         return NEWTON_MARGIN * min(th[f] / self.field_scales[f] for f in self.layout.fields)
 
     def _gmres(self, st, b, atol, w):
-        """GMRES on (I - QQᵀ) Â e = b (Â = I - J scaled) from e = 0; returns e
-        and the pairs (v, Â v) of every product it made."""
+        """GMRES(``gmres_restart``) on (I - QQᵀ) Â e = b (Â = I - J scaled) from
+        e = 0. Returns e and the number p of pairs (v, Â v) it left in the
+        store's columns k + 1 .. k + p (its first products, as many as the
+        store has room for; column k is kept for e's pair)."""
         from petsc4py import PETSc
         c = self._rows.comm
         comm = PETSc.COMM_SELF if c is None else PETSc.Comm(c)
         n, N = self.layout.size, self._rows.total
-        pairs_v, pairs_av = [], []
         apply, reducer = self._apply, self.reducer
-        Q = st["Q"]
+        k = st["k"]
+        Q, Zs, Qs = st["Q"][:, :k], st["Z"], st["Q"]
+        room = max(0, self.store_capacity - k - 1)
+        recorded = [0]
 
         class Deflated:
             def mult(self, mat, x, y):
-                v = x.getArray(readonly=True).copy()
+                v = x.getArray(readonly=True)
                 av = apply(v[:, None], w)[:, 0]
-                pairs_v.append(v)
-                pairs_av.append(av)
+                if recorded[0] < room:
+                    j = k + 1 + recorded[0]
+                    Zs[:, j], Qs[:, j] = v, av
+                    recorded[0] += 1
                 if Q.shape[1]:
                     av = av - Q @ reducer.sum(Q.T @ av)
                 y.setArray(av)
@@ -386,7 +477,8 @@ class InterfaceNewton(Acceleration):
         A = PETSc.Mat().createPython(((n, N), (n, N)), Deflated(), comm=comm)
         A.setUp()
         # at most N products: beyond that GMRES only circles in round-off
-        ksp = _gmres_solver(A, comm, atol, min(self.gmres_max_iterations, N - Q.shape[1] + 1))
+        maxit = min(self.gmres_max_iterations, N - k + 1)
+        ksp = _gmres_solver(A, comm, atol, maxit, min(maxit, self.gmres_restart))
         bv = PETSc.Vec().createMPI((n, N), comm=comm)
         bv.setArray(b)
         xv = bv.duplicate()
@@ -395,9 +487,7 @@ class InterfaceNewton(Acceleration):
         e = xv.getArray(readonly=True).copy()
         for o in (ksp, A, bv, xv):
             o.destroy()
-        if not pairs_v:
-            return e, np.zeros((n, 0)), np.zeros((n, 0))
-        return e, np.column_stack(pairs_v), np.column_stack(pairs_av)
+        return e, 1 + recorded[0]
 
     # -------------------------------------------------------------- info
     def info(self):
@@ -409,7 +499,8 @@ class InterfaceNewton(Acceleration):
         d.update(jacobian=self.jacobian, setup_time=self.setup_time,
                  field_scales=self.field_scales)
         if self.jacobian == "matrix-free":
-            d["stores"] = [(k, {n: a.copy() for n, a in st.items()}) for k, st in self._stores.items()]
+            d["stores"] = [(k, {n: np.ascontiguousarray(st[n][:, :st["k"]]) for n in ("Z", "Q")})
+                           for k, st in self._stores.items()]
         return d
 
     def load_state_dict(self, d):
@@ -422,8 +513,12 @@ class InterfaceNewton(Acceleration):
         self._scale = None if self.field_scales is None else self.layout.expand(self.field_scales)
         self._factors = {}   # rebuilt at the next update
         self._stores = {}
-        for k, st in d.get("stores", []):
+        for k, saved in d.get("stores", []):
             k = tuple(tuple(x) if isinstance(x, list) else x for x in k)
-            if st["Q"].shape[0] != self.layout.size:
+            if saved["Q"].shape[0] != self.layout.size:
                 raise ValueError("stored Krylov vectors do not match the interface size")
-            self._stores[k] = {n: np.array(a, dtype=np.float64) for n, a in st.items()}
+            kept = min(saved["Q"].shape[1], self.store_capacity)   # a smaller limit keeps the first
+            st = self._store(k)
+            for n in ("Z", "Q"):
+                st[n][:, :kept] = saved[n][:, :kept]
+            st["k"] = kept

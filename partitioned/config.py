@@ -256,6 +256,13 @@ ACCELERATION_SCHEMA: dict[str, dict[str, Key]] = {
                                     "(no restart)", check=_positive),
         "max_recycled": Key((int,), 4000, "matrix-free: cap on the Krylov pairs recycled "
                             "across steps", check=_positive),
+        # 2048 MiB: the default 3000 iterations without restart and 4000 recycled pairs fit
+        # it on the default cns with either transmission (11,211 interface values under
+        # Robin: 1.5 GiB by couplers.newton.krylov_bytes), a quarter of a 3-user 24 GiB machine
+        "krylov_memory_mb": Key(NUMBER, 2048.0, "matrix-free: limit [MiB per process] on the "
+                                "recycled store + GMRES basis; below what the two caps above "
+                                "need, GMRES restarts and the store stops growing "
+                                "(docs/newton_memory.md)", check=_positive),
     },
 }
 ACCELERATION_TYPE = Key((str,), "iqn-ils", "acceleration", choices=tuple(ACCELERATION_SCHEMA))

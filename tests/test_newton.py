@@ -199,7 +199,8 @@ def test_bad_input_is_refused_with_a_clear_message():
     with pytest.raises(ValueError, match="do not apply"):
         make_acceleration({"type": "interface-newton", "omega": 0.5})
     acc = make_acceleration({"type": "interface-newton", "jacobian": "matrix-free", "gmres_rtol": 1e-9,
-                             "block_size": 10, "gmres_max_iterations": 50, "max_recycled": 100})
+                             "block_size": 10, "gmres_max_iterations": 50, "max_recycled": 100,
+                             "krylov_memory_mb": 64})
     assert isinstance(acc, InterfaceNewton) and acc.jacobian == "matrix-free"
     with pytest.raises(ConfigError, match="jacobian"):
         load_config("configs/fluid_porous_box.toml", ["solver.acceleration.type=interface-newton",
