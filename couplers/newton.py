@@ -95,16 +95,18 @@ MIN_RESTART = 30
 
 def krylov_bytes(n, N, restart, capacity, max_iterations):
     """Peak bytes of the matrix-free variant on one process (the model that
-    :func:`krylov_plan` bounds): the store (``Z``, ``Q``: ``2 n capacity``
-    doubles) plus the larger of the GMRES cycle (PETSc's ``restart + 3``
-    basis vectors, rhs and solution, two Hessenberg matrices) and a store
-    update (at most ``min(capacity, max_iterations + 1)`` new pairs, about three
-    transient copies of them on rank 0: the QR copy or MPI gather (``N``
-    rows), the orthonormalised block and its second pass). ``n``: local
-    interface rows, ``N``: global."""
+    :func:`krylov_plan` bounds): the store (``Z``, ``Q``: ``2 n (capacity +
+    1)`` doubles, one spare column) plus the larger of the GMRES cycle
+    (PETSc's ``restart + 3`` basis vectors, rhs and solution, two Hessenberg
+    matrices) and a store update of ``p = min(capacity, max_iterations + 1)``
+    new pairs (three transient ``N x p`` blocks on rank 0 -- the MPI gather's
+    parts and their concatenation, LAPACK's QR copy; in serial only the last
+    -- and two ``p x p`` R factors). ``n``: local interface rows, ``N``:
+    global."""
     cycle = 8 * n * (restart + 5) + 16 * (restart + 2) * (restart + 1)
-    update = 24 * N * min(capacity, max_iterations + 1)
-    return 16 * n * capacity + max(cycle, update)
+    p = min(capacity, max_iterations + 1)
+    update = 24 * N * p + 16 * p * p
+    return 16 * n * (capacity + 1) + max(cycle, update)
 
 
 def krylov_plan(n, N, memory_mb, max_iterations, max_recycled):

@@ -243,3 +243,62 @@ def test_stability_subcommand_reports_the_spectrum(tmp_path):
     z = lam[:, 0] + 1j * lam[:, 1]
     assert serial["omega_max"] == pytest.approx(float(np.min(2 * (1 - z.real) / np.abs(1 - z) ** 2)),
                                                 rel=1e-12)
+
+
+def test_matrix_free_memory_stays_under_krylov_memory_mb(monkeypatch):
+    """A limit below what the problem's Krylov space needs (115 interface
+    values, ~106 products in the first step without limits): GMRES restarts,
+    the store stops at its capacity and later steps run GMRES again -- and the
+    answer is still the exact fixed point, one Newton update per step."""
+    import tracemalloc
+    import couplers.newton as newton_module
+    restarts = []
+    solver = newton_module._gmres_solver
+
+    def recording_solver(A, comm, atol, maxit, restart):
+        restarts.append(restart)   # (petsc4py 3.18 has no KSP.getGMRESRestart)
+        return solver(A, comm, atol, maxit, restart)
+    monkeypatch.setattr(newton_module, "_gmres_solver", recording_solver)
+    system = unstable(3, seed=13)
+    free = newton_scheme(system, "parallel", newton(jacobian="matrix-free"))
+    first_free = free.solve_step(0, 0.0).linear_columns
+    limit_mb = 0.3
+    acc = newton(jacobian="matrix-free", krylov_memory_mb=limit_mb)
+    sch = newton_scheme(system, "parallel", acc)
+    n = sch.layout.size
+    # the plan is tighter than what the unlimited run used: both mechanisms act
+    assert acc.gmres_restart < first_free and acc.store_capacity < first_free
+    assert newton_module.krylov_bytes(n, n, acc.gmres_restart, acc.store_capacity,
+                                      acc.gmres_max_iterations) <= limit_mb * 2 ** 20
+    restarts.clear()
+    tracemalloc.start()
+    try:
+        reps = []
+        for k in range(6):
+            base = tracemalloc.get_traced_memory()[0]
+            tracemalloc.reset_peak()
+            reps.append(sch.solve_step(k, 0.2 * k))
+            # numpy's side of the bound (PETSc's GMRES basis is not traced): the
+            # whole step, the sweeps included, stays under the limit
+            assert tracemalloc.get_traced_memory()[1] - base <= limit_mb * 2 ** 20, k
+    finally:
+        tracemalloc.stop()
+    assert restarts and max(restarts) == acc.gmres_restart
+    for st in acc._stores.values():
+        assert st["k"] <= acc.store_capacity
+        assert st["Q"].nbytes + st["Z"].nbytes == 16 * n * (acc.store_capacity + 1)
+    assert all(r.converged and r.iterations == 2 for r in reps), [r.iterations for r in reps]
+    # the store is full: later steps cannot be answered from it alone
+    assert all(r.linear_columns > 0 for r in reps[1:]), [r.linear_columns for r in reps]
+    # same tolerance argument as test_one_newton_update_per_step
+    err = rel_err(sch.values, system.exact(1.0))
+    assert max(err.values()) < 1e-8, err
+
+
+def test_krylov_memory_too_small_for_one_gmres_cycle_is_refused():
+    system = unstable(3, seed=13)
+    # 115 interface values: a 30-vector cycle needs ~0.05 MiB, twice that with the store
+    with pytest.raises(ValueError, match=r"krylov_memory_mb = 0.01 MiB.*30 Krylov.*115 values"):
+        newton_scheme(system, "parallel", newton(jacobian="matrix-free", krylov_memory_mb=0.01))
+    with pytest.raises(ValueError, match="krylov_memory_mb"):
+        newton(jacobian="matrix-free", krylov_memory_mb=0)
