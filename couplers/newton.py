@@ -99,13 +99,14 @@ def krylov_bytes(n, N, restart, capacity, max_iterations):
     1)`` doubles, one spare column) plus the larger of the GMRES cycle
     (PETSc's ``restart + 3`` basis vectors, rhs and solution, two Hessenberg
     matrices) and a store update of ``p = min(capacity, max_iterations + 1)``
-    new pairs (three transient ``N x p`` blocks on rank 0 -- the MPI gather's
-    parts and their concatenation, LAPACK's QR copy; in serial only the last
-    -- and two ``p x p`` R factors). ``n``: local interface rows, ``N``:
-    global."""
+    new pairs (two transient ``N x p`` blocks on rank 0: the MPI gather's parts
+    and their concatenation, then that and LAPACK's QR copy, then a permuted
+    block and its triangular solve; and up to five ``p x p`` matrices: R, the
+    Gram matrix, its reduction, its Cholesky factor, one spare). ``n``: local
+    interface rows, ``N``: global."""
     cycle = 8 * n * (restart + 5) + 16 * (restart + 2) * (restart + 1)
     p = min(capacity, max_iterations + 1)
-    update = 24 * N * p + 16 * p * p
+    update = 16 * N * p + 40 * p * p
     return 16 * n * (capacity + 1) + max(cycle, update)
 
 
@@ -377,16 +378,22 @@ class InterfaceNewton(Acceleration):
     def _independent_columns(self, A):
         """(R, perm): the numerically independent columns ``perm`` of the
         distributed ``A`` and the R of their pivoted QR (rank 0, broadcast)."""
-        from scipy.linalg import qr
+        from scipy.linalg import get_lapack_funcs
         g = self._rows.gather(A)
         info = None
         if g is not None:
-            R, perm = qr(g, mode="r", pivoting=True, check_finite=False)
+            # LAPACK geqp3 as scipy.linalg.qr(pivoting=True) calls it (optimal
+            # workspace), without the full-height R copy qr would return
+            geqp3, = get_lapack_funcs(("geqp3",), (g,))
+            lwork = int(geqp3(g, lwork=-1)[3][0].real)
+            f, jpvt, _, _, err = geqp3(g, lwork=max(lwork, 1), overwrite_a=False)
             del g
-            d = np.abs(np.diag(R))
+            if err != 0:
+                raise FloatingPointError(f"interface-newton: pivoted QR failed (info {err})")
+            d = np.abs(np.diag(f))
             # (I - J) Z = Q then holds to ~eps cond(R) (the projections' accuracy)
             k = int(np.sum(d > 1e-10 * d[0])) if d.size and d[0] > 0 else 0
-            info = (np.array(R[:k, :k]), perm[:k])
+            info = (np.triu(f[:k, :k]), jpvt[:k] - 1)
         return self._rows.bcast(info)
 
     def _orthonormalise(self, A, Z, R, perm):

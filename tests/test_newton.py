@@ -262,7 +262,7 @@ def test_matrix_free_memory_stays_under_krylov_memory_mb(monkeypatch):
     system = unstable(3, seed=13)
     free = newton_scheme(system, "parallel", newton(jacobian="matrix-free"))
     first_free = free.solve_step(0, 0.0).linear_columns
-    limit_mb = 0.3
+    limit_mb = 0.25
     acc = newton(jacobian="matrix-free", krylov_memory_mb=limit_mb)
     sch = newton_scheme(system, "parallel", acc)
     n = sch.layout.size
