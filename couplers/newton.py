@@ -75,6 +75,7 @@ basis stays orthonormal from step to step.
 """
 from __future__ import annotations
 
+import logging
 import math
 import time as _time
 
@@ -252,6 +253,15 @@ class InterfaceNewton(Acceleration):
             self.gmres_restart, self.store_capacity = krylov_plan(
                 self.layout.size, self._rows.total, self.krylov_memory_mb,
                 self.gmres_max_iterations, self.max_recycled)
+            N = self._rows.total
+            if self.gmres_restart < min(self.gmres_max_iterations, N + 1) or \
+                    self.store_capacity < self.max_recycled:
+                logging.getLogger("couplers").warning(
+                    "interface-newton: krylov_memory_mb = %g MiB for %d interface values: GMRES "
+                    "restarts every %d iterations (gmres_max_iterations %d), the store keeps at "
+                    "most %d pairs (max_recycled %d)", self.krylov_memory_mb, N,
+                    self.gmres_restart, self.gmres_max_iterations, self.store_capacity,
+                    self.max_recycled)
 
     def begin_step(self):
         super().begin_step()

@@ -245,7 +245,7 @@ def test_stability_subcommand_reports_the_spectrum(tmp_path):
                                                 rel=1e-12)
 
 
-def test_matrix_free_memory_stays_under_krylov_memory_mb(monkeypatch):
+def test_matrix_free_memory_stays_under_krylov_memory_mb(monkeypatch, caplog):
     """A limit below what the problem's Krylov space needs (115 interface
     values, ~106 products in the first step without limits): GMRES restarts,
     the store stops at its capacity and later steps run GMRES again -- and the
@@ -264,7 +264,9 @@ def test_matrix_free_memory_stays_under_krylov_memory_mb(monkeypatch):
     first_free = free.solve_step(0, 0.0).linear_columns
     limit_mb = 0.25
     acc = newton(jacobian="matrix-free", krylov_memory_mb=limit_mb)
-    sch = newton_scheme(system, "parallel", acc)
+    with caplog.at_level("WARNING", logger="couplers"):
+        sch = newton_scheme(system, "parallel", acc)
+    assert "restarts every" in caplog.text   # the user is told, before the time loop
     n = sch.layout.size
     # the plan is tighter than what the unlimited run used: both mechanisms act
     assert acc.gmres_restart < first_free and acc.store_capacity < first_free
