@@ -250,8 +250,9 @@ class InterfaceNewton(Acceleration):
                              f"(linear) pass; missing for {missing}")
         self.scheme = scheme
         if self.jacobian == "matrix-free":   # before the time loop: refuse a limit that cannot work
+            # the largest share of rows plans for every rank: one restart, one capacity
             self.gmres_restart, self.store_capacity = krylov_plan(
-                self.layout.size, self._rows.total, self.krylov_memory_mb,
+                max(self._rows.counts), self._rows.total, self.krylov_memory_mb,
                 self.gmres_max_iterations, self.max_recycled)
             N = self._rows.total
             if self.gmres_restart < min(self.gmres_max_iterations, N + 1) or \
