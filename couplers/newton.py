@@ -504,6 +504,15 @@ class InterfaceNewton(Acceleration):
         xv = bv.duplicate()
         xv.set(0.0)
         ksp.solve(bv, xv)
+        restart = min(maxit, self.gmres_restart)
+        if ksp.getConvergedReason() < 0 and restart < maxit:
+            # the limit made GMRES restart, and restarted GMRES can stagnate
+            need = krylov_bytes(max(self._rows.counts), N, maxit, self.store_capacity,
+                                self.gmres_max_iterations) / 2 ** 20
+            logging.getLogger("couplers").warning(
+                "interface-newton: GMRES(%d) stopped after %d iterations above its target "
+                "(restarted by krylov_memory_mb = %g MiB; %.0f MiB would run it unrestarted)",
+                restart, ksp.getIterationNumber(), self.krylov_memory_mb, need)
         e = xv.getArray(readonly=True).copy()
         for o in (ksp, A, bv, xv):
             o.destroy()

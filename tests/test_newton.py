@@ -297,6 +297,18 @@ def test_matrix_free_memory_stays_under_krylov_memory_mb(monkeypatch, caplog):
     assert max(err.values()) < 1e-8, err
 
 
+def test_restarted_gmres_that_stagnates_is_reported(caplog):
+    """Below ~0.25 MiB this system's GMRES(53) stagnates (||J|| ~ 900): the
+    step fails with the coupler's error, and the log names the limit and
+    what an unrestarted GMRES would need."""
+    from couplers.convergence import CouplingNotConverged
+    system = unstable(3, seed=13)
+    sch = newton_scheme(system, "parallel", newton(jacobian="matrix-free", krylov_memory_mb=0.2))
+    with caplog.at_level("WARNING", logger="couplers"), pytest.raises(CouplingNotConverged):
+        sch.solve_step(0, 0.0)
+    assert "above its target (restarted by krylov_memory_mb = 0.2 MiB" in caplog.text
+
+
 def test_krylov_memory_too_small_for_one_gmres_cycle_is_refused():
     system = unstable(3, seed=13)
     # 115 interface values: a 30-vector cycle needs ~0.05 MiB, twice that with the store
