@@ -528,7 +528,9 @@ class InterfaceNewton(Acceleration):
         d.update(jacobian=self.jacobian, setup_time=self.setup_time,
                  field_scales=self.field_scales)
         if self.jacobian == "matrix-free":
-            d["stores"] = [(k, {n: np.ascontiguousarray(st[n][:, :st["k"]]) for n in ("Z", "Q")})
+            # views, not copies: a store's first k columns never change once
+            # appended (updates write only the columns after them)
+            d["stores"] = [(k, {n: st[n][:, :st["k"]] for n in ("Z", "Q")})
                            for k, st in self._stores.items()]
         return d
 
