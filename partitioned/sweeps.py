@@ -325,8 +325,9 @@ def plot(rows, png: Path, title: str):
     ax.set_xlim(-0.5, len(methods) - 0.5)
     ax.set_ylim(len(case_keys) - 0.5, -0.5)
     fig.colorbar(im, ax=ax, label="mean coupling iterations per step")
-    ax.set_title(title + "\nred: div = diverged, max = iteration cap reached (@step.iteration), "
-                 "setup = cannot be set up, fail = other error, n/a = not applicable; text: mean/max iterations", fontsize=8)
+    ax.set_title(title + "\nred: div = diverged, max = iteration cap reached (@step.iteration),"
+                 "\nsetup = cannot be set up, fail = other error, n/a = not applicable; "
+                 "text: mean/max iterations", fontsize=8)
     fig.tight_layout()
     fig.savefig(png, dpi=120)
     plt.close(fig)
