@@ -63,6 +63,7 @@ import copy
 import itertools
 import json
 import math
+import os
 import time as _time
 from pathlib import Path
 
@@ -177,7 +178,7 @@ def not_by_default(strategy: dict) -> str:
     sol = strategy["solver"]
     if sol.get("scheme") == "parallel":
         return ("parallel scheme: at the seed's parameters its Dirichlet-Neumann map has "
-                "eigenvalues near +-50i and its interface vector twice the serial one "
+                "eigenvalues of modulus 50-70 off the real axis and its interface vector twice the serial one "
                 "(11,211 values on cns): no quasi-Newton variant converged in 1000 iterations "
                 "of the first step (docs/study.md), interface Newton needs a J of 4x the size")
     acc = sol.get("acceleration", {})
@@ -523,7 +524,7 @@ def _transmission_label(strategy: dict) -> str:
 
 class Study:
     """The study's runs and rows (see the module docstring). ``shard = (i, n)``
-    runs only the strategies of worker i of n (dealt out in turn); every worker runs the reference and the scene's level, worker 0 also the
+    takes, as worker i of n, each strategy no other worker has claimed yet (:meth:`_claim`); every worker runs the reference and the scene's level, worker 0 also the
     coarser levels and the rows of the strategies not run."""
 
     def __init__(self, cfg: dict, outdir: Path, quick: bool = False, tolerances=None,
@@ -554,8 +555,10 @@ class Study:
             self.not_run = [(st["name"], "not selected by --strategies") for st in every
                             if not strategy_filter(st["name"])]
         self.shard = shard
-        i, n = shard   # dealt out in a snake order, so that each worker gets a mix
-        self.strategies = [st for j, st in enumerate(chosen) if (j + j // n) % n == i]
+        # with workers, each takes the next strategy no other worker has claimed
+        # (a work queue: the strategies' costs differ by 10x, a fixed deal-out
+        # left one worker idle for a third of the study)
+        self.strategies = chosen
         self.rows = []
         self.comm = MPI.COMM_WORLD
         progress = progress or (lambda *a: print(*a, flush=True))
@@ -671,7 +674,9 @@ class Study:
             return
         self.discretisation_error = row.get("err_fields", math.nan)
         coupling = FieldError(views, own.data, self.axisymmetric)
-        for strategy in self.strategies:
+        for j, strategy in enumerate(self.strategies):
+            if not self._claim(j):
+                continue
             failed = None
             omega = self._omega(cfg, strategy, problem, initial)
             for tol in self.tolerances:
@@ -716,6 +721,23 @@ class Study:
                                                self.whole_cycle))
                     row.update(self._errors(coupling, "coupling_error_"))
                 self._add(row)
+
+    def _claim(self, j: int) -> bool:
+        """Whether this process runs strategy ``j``: always without workers;
+        with workers, if it is the first to create ``<study dir>/claims/j``
+        (atomic: O_CREAT | O_EXCL). Collective under MPI (rank 0 decides)."""
+        if self.shard[1] == 1:
+            return True
+        mine = None
+        if self.comm.rank == 0:
+            claims = self.outdir.parent / "claims"
+            claims.mkdir(exist_ok=True)
+            try:
+                os.close(os.open(claims / str(j), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+                mine = True
+            except FileExistsError:
+                mine = False
+        return self.comm.bcast(mine, root=0)
 
     def _add(self, row):
         self.rows.append(row)
@@ -963,6 +985,8 @@ def _run_workers(study: Study, workers: int, argv):
     if argv is None:
         raise ValueError("study: --workers needs the command line (argv) to start its workers")
     t0 = _time.perf_counter()
+    import shutil
+    shutil.rmtree(study.outdir / "claims", ignore_errors=True)  # a queue of this study only
     procs = []
     for i in range(workers):
         wdir = study.outdir / f"worker_{i}"

@@ -144,12 +144,18 @@ def test_default_strategies_and_the_reasons_for_the_others():
     assert len(study.Study(_cns(), "unused", strategy_filter="all").strategies) == len(every)
 
 
-def test_workers_share_the_strategies_out_exactly_once():
-    whole = [s["name"] for s in study.Study(_cns(), "unused", strategy_filter="all").strategies]
-    parts = [[s["name"] for s in study.Study(_cns(), "unused", strategy_filter="all",
-                                              shard=(i, 3)).strategies] for i in range(3)]
-    assert sorted(sum(parts, [])) == sorted(whole)
-    assert all(parts) and max(map(len, parts)) - min(map(len, parts)) <= 1
+def test_workers_share_the_strategies_out_exactly_once(tmp_path):
+    """Three workers of one study (each in its own directory under the
+    study's) claiming in turn: every strategy goes to exactly one of them."""
+    workers = [study.Study(_cns(), tmp_path / f"worker_{i}", strategy_filter="all", shard=(i, 3))
+               for i in range(3)]
+    n = len(workers[0].strategies)
+    taken = [[j for j in range(n) if w._claim(j)] for w in workers]
+    assert sorted(sum(taken, [])) == list(range(n))
+    assert taken[0] == list(range(n)) and taken[1] == taken[2] == []  # the first takes what is free
+    rest = [[j for j in range(n) if w._claim(j)] for w in workers]
+    assert rest == [[], [], []]   # nothing is claimed twice
+    assert study.Study(_cns(), tmp_path / "alone")._claim(0)   # without workers: always
 
 
 def test_worker_command_line_drops_workers_and_output():
