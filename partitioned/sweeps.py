@@ -229,8 +229,9 @@ def run_case(base_path, base_overrides, case, strategies, steps=DEFAULT_STEPS,
         if not rec.error and not ref.error:
             row["difference_to_monolithic"] = max(compare.relative_difference(rec, ref).values())
         row["status"] = rec.error or "ok"
-        progress(f"  {strategy['name']}: {row['status'][:140]} "
-                 f"(its {row['mean_iterations']:.1f}/{row['max_iterations']})")
+        done_steps = (f"its {row['mean_iterations']:.1f}/{row['max_iterations']} over "
+                      f"{row['steps_done']} steps" if rec.iterations else "no step done")
+        progress(f"  {strategy['name']}: {row['status'][:140]} ({done_steps})")
         rows.append(row)
     if done is not None:
         done[case_key] = rows
