@@ -68,16 +68,17 @@ class LinearSystem:
     def rhs(self, w, t):
         return self.scales[w] * (self.bhat[w] + np.sin(t) * self.chat[w])
 
+    def apply_blocks(self, z, w, reads, data):
+        """z += the (scaled) blocks of output w applied to the read fields."""
+        for r in reads:
+            if (w, r) in self.blocks:
+                z += (self.scales[w] / self.scales[r]) * (self.blocks[(w, r)] @ data[r])
+        return z
+
     def solve_fn(self, reads, writes):
         def solve(data):
-            out = {}
-            for w in writes:
-                z = self.rhs(w, self.t).copy()
-                for r in reads:
-                    if (w, r) in self.blocks:
-                        z += (self.scales[w] / self.scales[r]) * (self.blocks[(w, r)] @ data[r])
-                out[w] = z
-            return out
+            return {w: self.apply_blocks(self.rhs(w, self.t).copy(), w, reads, data)
+                    for w in writes}
         return solve
 
     def participants(self, overrides=None):

@@ -27,15 +27,9 @@ SYSTEMS = {2: (SPEC2, SIZES2, SCALES2), 3: (SPEC3, SIZES3, SCALES3), 4: (SPEC4, 
 def homogeneous_fn(system, reads, writes):
     """The participant's linear part: its blocks applied to m directions."""
     def homogeneous(data, at):
-        out = {}
-        for w in writes:
-            m = next(iter(data.values())).shape[1]
-            z = np.zeros((system.sizes[w], m))
-            for r in reads:
-                if (w, r) in system.blocks:
-                    z += (system.scales[w] / system.scales[r]) * (system.blocks[(w, r)] @ data[r])
-            out[w] = z
-        return out
+        m = next(iter(data.values())).shape[1]
+        return {w: system.apply_blocks(np.zeros((system.sizes[w], m)), w, reads, data)
+                for w in writes}
     return homogeneous
 
 
