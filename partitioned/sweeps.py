@@ -57,29 +57,23 @@ DEFAULT_STEPS = 3
 #: (28 cases x every strategy), printed in every row and the figure; a
 #: strategy that needs more is reported as not converged at the cap
 DEFAULT_MAX_ITERATIONS = 500
-#: the default strategy set, (scheme, acceleration, transmission on every
-#: interface): one of each family, each the best of its family in the study
+#: the default strategy set, by name (serial scheme, one transmission on
+#: both interfaces): one of each family, each the best of its family in the study
 #: on the default cns (docs/study.md) -- the textbook baseline (constant
 #: relaxation, Dirichlet-Neumann), the best classical one (Aitken with Robin
 #: transmission), the best quasi-Newton (IQN-ILS, whole memory,
 #: Dirichlet-Neumann) and the exact one (assembled interface Newton,
 #: Dirichlet-Neumann). Every strategy costs up to a minute of CPU per case on
-#: cns (28 cases): all 56 would take a day; ``--strategies all`` runs them.
-DEFAULT_STRATEGIES = (("serial", "constant", "dirichlet-neumann"),
-                      ("serial", "aitken", "robin"),
-                      ("serial", "iqn-ils", "dirichlet-neumann"),
-                      ("serial", "interface-newton[assembled]", "dirichlet-neumann"))
+#: cns (27 cases): all 56 would take a day; ``--strategies all`` runs them.
+DEFAULT_STRATEGIES = tuple(f"serial/{acceleration}/sigma={t}+dura={t}" for acceleration, t in (
+    ("constant", "dirichlet-neumann"), ("aitken", "robin"), ("iqn-ils", "dirichlet-neumann"),
+    ("interface-newton[assembled]", "dirichlet-neumann")))
 
 
 def in_default_set(strategy: dict) -> bool:
-    """Whether ``strategy`` (one of :func:`partitioned.study.strategies`) is
-    in :data:`DEFAULT_STRATEGIES`."""
-    sol = strategy["solver"]
-    acc = sol["acceleration"]
-    label = acc["type"] + "".join(f"[{v}]" for k, v in acc.items() if k != "type")
-    transmission = set(sol.get("transmission", {}).values()) or {"dirichlet-neumann"}
-    return any(sol["scheme"] == s and label == a and transmission == {t}
-               for s, a, t in DEFAULT_STRATEGIES)
+    """Whether ``strategy`` (one of :func:`partitioned.study.strategies`, whose
+    names are the same on every scene) is in :data:`DEFAULT_STRATEGIES`."""
+    return strategy["name"] in DEFAULT_STRATEGIES
 
 
 def _get(cfg, dotted):
