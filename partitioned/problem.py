@@ -90,4 +90,6 @@ class CoupledProblem:
         return q
 
     def absorption_pressure(self) -> float:
-        return float(self.subsolvers["fluid"].output_values()["absorption_pressure"])
+        """The fluid's mean absolute pressure over Omega^{f,absp} [Pa]."""
+        fluid = self.subsolvers["fluid"]
+        return float(fluid.output_values(["absorption_pressure"])["absorption_pressure"])

@@ -347,10 +347,14 @@ class Subsolver:
             out.append(compat.sub_values(self.solution, dofs, dolfinx.fem.Function(V, name=name)))
         return out
 
-    def output_values(self) -> dict:
+    def output_values(self, names=None) -> dict:
+        """The outputs of the current solution (``names``: only these; each
+        costs a mat-vec, and a caller that needs one 0D value should not pay
+        for the interface traces)."""
         out = {}
         x = compat.petsc_vec(self.solution)
-        for name, o in self.outputs.items():
+        for name in self.outputs if names is None else names:
+            o = self.outputs[name]
             if o.space is None:
                 z = o.O.dot(x) + (float(o.offset()) if o.offset else 0.0)
             else:

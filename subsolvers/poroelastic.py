@@ -539,25 +539,27 @@ class PoroelasticSolver(Subsolver):
 
     # --------------------------------------------------------------- QoIs
     def _build_quantities(self):
-        """Compiled forms of the QoIs (see :meth:`quantities`)."""
+        """The QoIs (see :meth:`quantities`), each linear in the solution x:
+        a vector m and a constant denominator, quantity = m . x / den (one
+        dot product a step instead of a mesh-wide assembly)."""
         c, dx, ds, dS, one = self.c, self._dx, self._ds, self._dS, self._one
         ft = self.submesh.facet_tags
         r = c.r
-        d, p, _ = ufl.split(self.solution)
-        self._qforms = {}
+        w, q, _ = ufl.TestFunctions(self.W)
+        self._qvectors = {}
         for region in self.regions:
             tag = T.CELL[region]
-            self._qforms[f"mean_pressure_{region}"] = (dolfinx.fem.form(p * r * dx(tag)),
-                                                       dolfinx.fem.form(one * r * dx(tag)))
-        self._div_form = dolfinx.fem.form(c.div(d) * r * dx)
+            self._qvectors[f"mean_pressure_{region}"] = (
+                assemble_vector(q * r * dx(tag)), self._scalar(dolfinx.fem.form(one * r * dx(tag))))
+        self._div_vector = assemble_vector(c.div(w) * r * dx)
         self._levels = {}
         for level in T.SPINAL_LEVELS:
             tag = T.FACET[f"level_{level}"]
             if tag_present(ft, tag):
                 ax = self.axial
-                num = d[ax] * r * one * ds(tag) + ufl.avg(d[ax] * r * one) * dS(tag)
+                num = w[ax] * r * one * ds(tag) + ufl.avg(w[ax] * r * one) * dS(tag)
                 den = r * one * ds(tag) + ufl.avg(r * one) * dS(tag)
-                self._levels[level] = (dolfinx.fem.form(num), dolfinx.fem.form(den))
+                self._levels[level] = (assemble_vector(num), self._scalar(dolfinx.fem.form(den)))
         # cross-sections of the tissue given by height (the CNS geometry tags
         # its level cross-sections in the SAS only): sampled means
         positions = dict(self.submesh.extra.get("level_positions", {}) or {})
@@ -634,19 +636,20 @@ class PoroelasticSolver(Subsolver):
         x[axial] = y_L for the heights in ``terms.level_positions`` or
         ``submesh.extra["level_positions"]`` ({level: y_L [m]})."""
         p0 = self.params["rest_pressure"]
+        x = compat.petsc_vec(self.solution)
         q = {}
-        for key, (num, den) in self._qforms.items():
-            q[key] = self._scalar(num) / self._scalar(den) + p0
+        for key, (num, den) in self._qvectors.items():
+            q[key] = num.dot(x) / den + p0
         if "mean_pressure_parenchyma" in q:
             q["icp"] = q["mean_pressure_parenchyma"]
-        q["tissue_volume_change"] = self.c.revolution * self._scalar(self._div_form)
+        q["tissue_volume_change"] = self.c.revolution * self._div_vector.dot(x)
         gdim = self.mesh.geometry.dim
         n_owned = self.V_d.dofmap.index_map.size_local * gdim
         dvals = self.solution.x.array[self.map_d[:n_owned]].reshape(-1, gdim)
         local = float(np.sqrt((dvals ** 2).sum(axis=1)).max()) if dvals.size else 0.0
         q["max_displacement"] = self.comm.allreduce(local, op=MPI.MAX)
         for level, (num, den) in self._levels.items():
-            q[f"displacement_{level}"] = self._scalar(num) / self._scalar(den)
+            q[f"displacement_{level}"] = num.dot(x) / den
         if self._samples:
             compat.sub_values(self.solution, self.map_d, self._d_work)
             for level, (pts, cells, w) in self._samples.items():
