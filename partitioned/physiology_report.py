@@ -287,6 +287,16 @@ def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None,
         if after.sum() >= 20:
             vs_control["recovery fit vs control"] = exponential_fit(
                 tm[after], (mid - np.pad(ctrl[0], (0, max(0, len(mid) - m)))[:len(mid)])[after], t_end)
+            if covered:
+                # how much of the rise is gone by the last cycle both runs cover
+                rise_last = float(mid[m - 1] - ctrl[0][m - 1])
+                rise_end = float(mid[k_end] - ctrl[0][k_end])
+                vs_control["ICP rise at the last common cycle vs control [Pa]"] = rise_last
+                vs_control["fraction of the rise recovered by then"] = 1.0 - rise_last / rise_end
+                # the valve's duty: what it absorbs over the relaxation against an
+                # always-open valve at the same mean CSF pressure rise (beta * rise)
+                fm_rise = float(np.mean((mid_fm[:m] - ctrl[1][:m])[after]))
+                vs_control["mean CSF pressure rise at the FM over the relaxation vs control [Pa]"] = fm_rise
     q_in = data.get("fluid.injection_rate_ml_per_s", np.zeros_like(t))
     q_out = data.get("valve.absorption_rate_ml_per_s", np.zeros_like(t))
     V_in, V_out = np.cumsum(q_in) * dt, np.cumsum(q_out) * dt
@@ -309,6 +319,12 @@ def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None,
     after = tm > t_end
     if after.sum() >= 20:   # a time constant of minutes needs tens of cycles of recovery
         out["recovery fit"] = exponential_fit(tm[after], mid[after], t_end)
+    relax = t > t_end
+    if relax.any() and "mean CSF pressure rise at the FM over the relaxation vs control [Pa]" in out:
+        open_valve = par["absorption_coefficient"] * out[
+            "mean CSF pressure rise at the FM over the relaxation vs control [Pa]"] / ML
+        out["mean absorption rate over the relaxation [mL/s]"] = float(q_out[relax].mean())
+        out["always-open valve at that rise, beta * rise [mL/s]"] = float(open_valve)
     out["seed ICP rise [Pa]"] = SEED["icp_rise_1ml"] if par["injection_volume"] < 3 * ML else SEED["icp_rise_5ml"]
     best = out.get("ICP rise at the end of the injection vs control [Pa]", math.nan)
     out["ICP rise [Pa] (vs control if available)"] = best if best == best else rise
@@ -605,11 +621,26 @@ def report_injection(res: dict, others: dict) -> list[str]:
             big, small = (rise, r_o) if res["injected volume [mL]"] > v_o else (r_o, rise)
             L.append(_row(f"ratio of rises (5 mL / 1 mL; with {name})", big / small, SEED["ratio"],
                           "4.5-5.0 (issue)", _verdict(big / small, 4.5, 5.0)))
+    window = res["simulated until [s]"] - res["end of injection [s]"]
     for key in ("recovery fit", "recovery fit vs control"):
         fit = res.get(key, {})
         if "tau [s]" in fit:
+            # a time constant far beyond the fitted window is no recovery, not a measurement
+            slow = not 0 < fit["tau [s]"] < 10 * window
             L.append(_row(f"{key}: exponential time constant [s] (fit r²), fitted from {fit['t0 [s]']:g} s",
-                          f"{fit['tau [s]']:.0f} ({fit['r2']:.3f})", "near-exponential", "", ""))
+                          f"{fit['tau [s]']:.0f} ({fit['r2']:.3f})", "near-exponential", "",
+                          "no measurable recovery (τ > 10 × the fitted window)" if slow else ""))
+    if "fraction of the rise recovered by then" in res:
+        L.append(_row("ICP rise vs control at the last common cycle [Pa]; fraction of the rise recovered",
+                      f"{res['ICP rise at the last common cycle vs control [Pa]']:.1f}; "
+                      f"{100 * res['fraction of the rise recovered by then']:.1f} %", "", "", ""))
+    if "mean absorption rate over the relaxation [mL/s]" in res:
+        a, b = (res["mean absorption rate over the relaxation [mL/s]"],
+                res["always-open valve at that rise, beta * rise [mL/s]"])
+        L.append(_row("valve over the relaxation: mean absorption rate / beta × mean FM pressure rise "
+                      "(an always-open valve) [mL/min]",
+                      f"{60 * a:.3g} / {60 * b:.3g} = {100 * a / b:.0f} %" if b > 0 else f"{60 * a:.3g} / –",
+                      "", "", "p_th is the top of the pulsating pressure: the valve opens only at the pulse peaks"))
     if "0D" in res:
         z = res["0D"]
         L.append(_row("craniospinal compliance (V_inj - V_abs)/rise [mL/Pa]",

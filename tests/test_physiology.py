@@ -77,6 +77,34 @@ def test_injection_rise_is_taken_against_the_control_run():
     assert 120.0 - 0.5 * 60.0 <= r["ICP rise at the end of the injection [Pa]"] <= 120.0 - 0.5 * 59.0
 
 
+def test_recovery_against_the_control_run():
+    """A rise that decays exponentially after the injection, constant per
+    cycle: the recovered fraction, the fitted time constant and the
+    always-open valve's rate are known in closed form."""
+    from partitioned.physiology_report import analyse_injection
+    cfg = load_config("configs/cns_injection_1ml.toml", ["protocol.kind=none",
+                                                          "parameters.absorption_threshold=1e4"])
+    n, dt, tau = 80, 0.0125, 40.0
+    t = dt * np.arange(1, 100 * n + 1)
+    k = np.ceil(t - 1e-9)                                    # the cycle (k-1, k] of each step
+    response = np.where(k <= 60, 2.0 * k, 120.0 * np.exp(-(k - 60) / tau))
+    pulse = 300.0 * np.sin(2 * np.pi * t)
+    series = lambda extra: {"time": t, "poroelastic.icp": 700.0 + pulse + extra,  # noqa: E731
+                            "fluid.mean_pressure_foramen_magnum": 700.0 + extra + 0 * t,
+                            "fluid.flow_rate_foramen_magnum": np.zeros_like(t)}
+    start = {"icp_envelope_mean": 700.0, "fm_pressure_envelope_mean": 700.0, "icp_max": 1000.0}
+    r = analyse_injection(series(response), cfg, n, start, control=series(0.0))
+    # cycle 100 is 40 cycles after the end of the injection: exp(-40/tau) of the rise is left
+    # (envelopes of a per-cycle constant are exact: round-off only)
+    assert r["fraction of the rise recovered by then"] == pytest.approx(1 - math.exp(-40 / tau), rel=1e-12)
+    # the fit sees an exact exponential (y_inf = 0); 1e-6: curve_fit's default tolerances
+    assert r["recovery fit vs control"]["tau [s]"] == pytest.approx(tau, rel=1e-6)
+    beta = cfg["parameters"]["absorption_coefficient"]
+    mean_rise = np.mean(120.0 * np.exp(-np.arange(1, 41) / tau))
+    assert r["always-open valve at that rise, beta * rise [mL/s]"] == pytest.approx(beta * mean_rise * 1e6, rel=1e-12)
+    assert r["mean absorption rate over the relaxation [mL/s]"] == 0.0   # no valve in the series
+
+
 # ------------------------------------------------------------ config
 def test_injection_protocol_needs_its_checkpoint(tmp_path):
     missing = load_config("configs/cns_injection_1ml.toml",
