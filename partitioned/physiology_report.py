@@ -601,6 +601,18 @@ def report_injection(res: dict, others: dict) -> list[str]:
               + ("the injection did not finish, no rise is reported." if not res["injection finished"]
                  else "the recovery fit covers only the simulated part."), ""]
     L += ["| quantity | this model | seed | range (source) | |", "|---|---|---|---|---|"]
+    if res["injected volume [mL]"] == 0:   # the control run: its drift, nothing to hold against the seed
+        L.append(_row("control run (no injection): change of the ICP envelope mean by the end of the "
+                      "injection window, vs the last physiological cycle [Pa]",
+                      res["ICP rise at the end of the injection [Pa]"], "", "",
+                      "the periodic state's slow drift the injections are measured against"))
+        fit = res.get("recovery fit", {})
+        if "tau [s]" in fit:
+            base = res["baseline ICP (envelope mean, last physiological cycle) [Pa]"]
+            L.append(_row(f"drift after {fit['t0 [s]']:g} s: exponential time constant [s] (fit r²); "
+                          "its asymptote vs the last physiological cycle [Pa]",
+                          f"{fit['tau [s]']:.0f} ({fit['r2']:.3f}); {fit['y_inf [Pa]'] - base:.1f}", "", "", ""))
+        return L
     rise = res["ICP rise [Pa] (vs control if available)"]
     seed = res["seed ICP rise [Pa]"]
     how = "vs the control run" if res.get("ICP rise at the end of the injection vs control [Pa]", math.nan) == rise \

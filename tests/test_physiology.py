@@ -105,6 +105,23 @@ def test_recovery_against_the_control_run():
     assert r["mean absorption rate over the relaxation [mL/s]"] == 0.0   # no valve in the series
 
 
+def test_control_run_report_is_not_held_against_the_seed():
+    """The 0 mL control reports its drift, not a 'rise' outside the seed's range."""
+    from partitioned.physiology_report import analyse_injection, report_injection
+    cfg = load_config("configs/cns_injection_control.toml", ["protocol.kind=none",
+                                                              "parameters.absorption_threshold=1e4"])
+    n, dt = 80, 0.0125
+    t = dt * np.arange(1, 100 * n + 1)
+    data = {"time": t, "poroelastic.icp": 700.0 - 0.1 * t + 300.0 * np.sin(2 * np.pi * t),
+            "fluid.mean_pressure_foramen_magnum": 700.0 - 0.1 * t,
+            "fluid.flow_rate_foramen_magnum": np.zeros_like(t)}
+    res = analyse_injection(data, cfg, n, {"icp_envelope_mean": 700.0, "fm_pressure_envelope_mean": 700.0,
+                                           "icp_max": 1000.0})
+    text = "\n".join(report_injection(res, {}))
+    assert "control run (no injection)" in text
+    assert "outside" not in text and "161.4" not in text
+
+
 # ------------------------------------------------------------ config
 def test_injection_protocol_needs_its_checkpoint(tmp_path):
     missing = load_config("configs/cns_injection_1ml.toml",
