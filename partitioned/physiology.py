@@ -303,6 +303,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
     bar = progress_bar(len(times), 0, progress and comm.rank == 0)
     clock = {"solve": 0.0, "quantities": 0.0, "output": 0.0}
     iterations, changes, status = [], [], "completed"
+    setup = 0.0
     monitored = list(pro["monitored"])
     t_loop = _time.perf_counter()
     import signal
@@ -325,6 +326,7 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
             recorder.record(row)
             iterations.append(res.iterations)
             clock["solve"] += res.solve_time
+            setup += res.setup_time   # interface Newton: building and factorising J (in "solve")
             clock["quantities"] += res.quantities_time + c2 - c1
             clock["output"] += _time.perf_counter() - c2
             bar.update(1)
@@ -356,6 +358,10 @@ def run(cfg: dict, scene, bundle=None, progress: bool = True) -> int:
                      | {"all": 1e3 * wall / max(len(iterations), 1)},
                      "mean iterations per step": float(np.mean(iterations)) if iterations else math.nan,
                      "max iterations per step": int(max(iterations)) if iterations else 0})
+        if setup:
+            n_done = max(len(iterations), 1)
+            info["interface Jacobian set-up [s]"] = setup
+            info["solve per step without the set-up [ms]"] = 1e3 * (clock["solve"] - setup) / n_done
         data = series.arrays() if comm.rank == 0 else None
         results = None
         if comm.rank == 0 and iterations:

@@ -733,7 +733,10 @@ def write_report(outdir: Path, cfg: dict, info: dict, results: dict | None, data
          f"Wall time: build {info['build [s]']:.1f} s, time loop {info['time loop [s]']:.1f} s "
          f"({info['per step [ms]']['all']:.1f} ms per step: solve {info['per step [ms]']['solve']:.1f}, "
          f"quantities {info['per step [ms]']['quantities']:.1f}, output {info['per step [ms]']['output']:.1f}); "
-         f"iterations per step {info['mean iterations per step']:.2f} (max {info['max iterations per step']}).", "",
+         f"iterations per step {info['mean iterations per step']:.2f} (max {info['max iterations per step']})"
+         + (f"; of the solve, the interface Jacobian set-up {info['interface Jacobian set-up [s]']:.1f} s, "
+            f"{info['solve per step without the set-up [ms]']:.1f} ms per step without it"
+            if "interface Jacobian set-up [s]" in info else "") + ".", "",
          "Modelling choices: " + ", ".join(f"{k} = {v}" for k, v in info["modelling choices"].items())
          + " (docs/model.md).", ""]
     if results is None:
