@@ -224,21 +224,29 @@ def cycle_envelopes(t: np.ndarray, q: np.ndarray, n: int):
     return tt.mean(axis=1), up, lo, 0.5 * (up + lo)
 
 
-def exponential_fit(t, y, t0):
-    """y = y_inf + A exp(-(t - t0)/tau): dict of the fit and its r^2."""
+def exponential_fit(t, y, t0, y_inf=None):
+    """y = y_inf + A exp(-(t - t0)/tau): dict of the fit and its r^2. With
+    ``y_inf`` given the asymptote is fixed (a rise against the control run
+    recovers towards 0): over a window much shorter than tau a free
+    asymptote makes tau unidentifiable (the fit tends to a line)."""
     from scipy.optimize import curve_fit
     t, y = np.asarray(t, float), np.asarray(y, float)
+    fixed = y_inf is not None
 
-    def f(x, y_inf, A, tau):
-        return y_inf + A * np.exp(-(x - t0) / tau)
-    p0 = (float(y[-1]), float(y[0] - y[-1]), max(float(t[-1] - t0) / 2, 1.0))
+    def f(x, *p):
+        a, (A, tau) = (y_inf, p) if fixed else (p[0], p[1:])
+        return a + A * np.exp(-(x - t0) / tau)
+    guess = (float(y[0] - y[-1]) if not fixed else float(y[0] - y_inf), max(float(t[-1] - t0) / 2, 1.0))
+    p0 = guess if fixed else (float(y[-1]),) + guess
     try:
-        (y_inf, A, tau), _ = curve_fit(f, t, y, p0=p0, maxfev=20000)
+        p, _ = curve_fit(f, t, y, p0=p0, maxfev=20000)
     except RuntimeError as exc:
         return {"error": str(exc)}
-    res = y - f(t, y_inf, A, tau)
+    res = y - f(t, *p)
     tot = float(((y - y.mean()) ** 2).sum())
+    y_inf, A, tau = (y_inf, *p) if fixed else p
     return {"y_inf [Pa]": float(y_inf), "amplitude [Pa]": float(A), "tau [s]": float(tau),
+            "asymptote": "fixed" if fixed else "fitted",
             "r2": 1 - float((res ** 2).sum()) / tot if tot > 0 else math.nan, "t0 [s]": float(t0)}
 
 
@@ -285,8 +293,9 @@ def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None,
                 float(ctrl[0][min(k_end, m - 1)] - base)}
         after = (tm > t_end) & (np.arange(len(tm)) < m)
         if after.sum() >= 20:
-            vs_control["recovery fit vs control"] = exponential_fit(
-                tm[after], (mid - np.pad(ctrl[0], (0, max(0, len(mid) - m)))[:len(mid)])[after], t_end)
+            rise_t = (mid - np.pad(ctrl[0], (0, max(0, len(mid) - m)))[:len(mid)])[after]
+            vs_control["recovery fit vs control"] = exponential_fit(tm[after], rise_t, t_end)
+            vs_control["recovery fit vs control, towards 0"] = exponential_fit(tm[after], rise_t, t_end, 0.0)
             if covered:
                 # how much of the rise is gone by the last cycle both runs cover
                 rise_last = float(mid[m - 1] - ctrl[0][m - 1])
@@ -634,7 +643,7 @@ def report_injection(res: dict, others: dict) -> list[str]:
             L.append(_row(f"ratio of rises (5 mL / 1 mL; with {name})", big / small, SEED["ratio"],
                           "4.5-5.0 (issue)", _verdict(big / small, 4.5, 5.0)))
     window = res["simulated until [s]"] - res["end of injection [s]"]
-    for key in ("recovery fit", "recovery fit vs control"):
+    for key in ("recovery fit", "recovery fit vs control", "recovery fit vs control, towards 0"):
         fit = res.get(key, {})
         if "tau [s]" in fit:
             # a time constant far beyond the fitted window is no recovery, not a measurement

@@ -99,6 +99,7 @@ def test_recovery_against_the_control_run():
     assert r["fraction of the rise recovered by then"] == pytest.approx(1 - math.exp(-40 / tau), rel=1e-12)
     # the fit sees an exact exponential (y_inf = 0); 1e-6: curve_fit's default tolerances
     assert r["recovery fit vs control"]["tau [s]"] == pytest.approx(tau, rel=1e-6)
+    assert r["recovery fit vs control, towards 0"]["tau [s]"] == pytest.approx(tau, rel=1e-6)
     beta = cfg["parameters"]["absorption_coefficient"]
     mean_rise = np.mean(120.0 * np.exp(-np.arange(1, 41) / tau))
     assert r["always-open valve at that rise, beta * rise [mL/s]"] == pytest.approx(beta * mean_rise * 1e6, rel=1e-12)
