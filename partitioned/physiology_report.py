@@ -393,13 +393,19 @@ def figures_physiological(outdir: Path, data: dict, res: dict, cfg: dict, n: int
     m = ax[1].pcolormesh(t, depth * 1e3, Z, shading="gouraud", cmap="RdBu_r",
                          vmin=-np.abs(Z).max(), vmax=np.abs(Z).max())
     fig.colorbar(m, ax=ax[1], label="caudocranial flow [mL/s]")
+    period = cfg["time"]["cycle_period"]
     pw = res["pulse wave"]
-    tp = np.array(pw["peak times [s]"]) % cfg["time"]["cycle_period"]
+    tp = np.array(pw["peak times [s]"]) % period
     ax[1].plot(tp, np.array(pw["depths [m]"]) * 1e3, "w*", ms=9)
-    tl = np.linspace(min(pw["peak times [s]"]), max(pw["peak times [s]"]), 2)
-    ax[1].plot(tl % cfg["time"]["cycle_period"] if np.ptp(tl % 1) > 0 else tl,
-               (pw["pws [m/s]"] * tl + pw["intercept [m]"]) * 1e3, "k--",
-               label=f"PWS {pw['pws [m/s]']:.2f} m/s, r² {pw['r2']:.2f}")
+    # each fit over its own levels' peak times (unwrapped near the first level's)
+    for key, style, what in (("pulse wave", "k--", "all levels"), ("pulse wave C2-L1", "k-", "C2-L1")):
+        fit = res.get(key)
+        if not fit:
+            continue
+        tl = np.linspace(min(fit["peak times [s]"]), max(fit["peak times [s]"]), 2)
+        shift = period * np.floor(tl.min() / period)   # into the plotted cycle
+        ax[1].plot(tl - shift, (fit["pws [m/s]"] * tl + fit["intercept [m]"]) * 1e3, style,
+                   label=f"PWS {what} {fit['pws [m/s]']:.2f} m/s, r² {fit['r2']:.2f}")
     ax[1].invert_yaxis()
     ax[1].set(xlabel="time in cycle [s]", ylabel="depth below FM [mm]", title="(b) along the spinal SAS")
     ax[1].legend(fontsize=7, loc="lower right")
@@ -500,11 +506,13 @@ def figures_injection(outdir: Path, data: dict, res: dict, cfg: dict, n: int) ->
     if control is not None and len(control["time"]) >= n:
         ct, _, _, cmid = cycle_envelopes(control["time"], control["poroelastic.icp"], n)
         a.plot(ct, cmid, color="0.4", ls="--", lw=1, label="control (no injection)")
-    fit = res.get("recovery fit", {})
-    if "tau [s]" in fit:
-        tt = tm[tm > fit["t0 [s]"]]
-        a.plot(tt, fit["y_inf [Pa]"] + fit["amplitude [Pa]"] * np.exp(-(tt - fit["t0 [s]"]) / fit["tau [s]"]),
-               "r--", label=f"exp fit, tau {fit['tau [s]']:.0f} s")
+        fit = res.get("recovery fit vs control, towards 0", {})
+        m = min(len(tm), len(cmid))
+        if "tau [s]" in fit:   # the control plus the decaying rise
+            after = tm[:m] > fit["t0 [s]"]
+            tt = tm[:m][after]
+            a.plot(tt, cmid[:m][after] + fit["amplitude [Pa]"] * np.exp(-(tt - fit["t0 [s]"]) / fit["tau [s]"]),
+                   "r--", label=f"control + exp fit, tau {fit['tau [s]']:.0f} s")
     a.set(xlabel="time [s]", ylabel="ICP [Pa]", title=f"(a) ICP; rise {res['ICP rise [Pa] (vs control if available)']:.1f} Pa")
     a.legend(fontsize=7)
     q_in = data.get("fluid.injection_rate_ml_per_s", np.zeros_like(t))
