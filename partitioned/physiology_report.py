@@ -236,8 +236,9 @@ def exponential_fit(t, y, t0, y_inf=None):
     def f(x, *p):
         a, (A, tau) = (y_inf, p) if fixed else (p[0], p[1:])
         return a + A * np.exp(-(x - t0) / tau)
-    guess = (float(y[0] - y[-1]) if not fixed else float(y[0] - y_inf), max(float(t[-1] - t0) / 2, 1.0))
-    p0 = guess if fixed else (float(y[-1]),) + guess
+    a0 = y_inf if fixed else float(y[-1])
+    guess = (float(y[0] - a0), max(float(t[-1] - t0) / 2, 1.0))
+    p0 = guess if fixed else (a0,) + guess
     try:
         p, _ = curve_fit(f, t, y, p0=p0, maxfev=20000)
     except RuntimeError as exc:
@@ -282,26 +283,25 @@ def analyse_injection(data: dict, cfg: dict, n: int, start: dict | None,
     if ctrl is not None:
         m = min(len(mid), len(ctrl[0]))
         covered = finished and k_end < m
+        rise_c = mid[:m] - ctrl[0][:m]   # the ICP rise against the control, per common cycle
         vs_control = {
             "control covers the end of the injection": bool(covered),
             "control simulated until [s]": float(control["time"][-1]),
             "ICP rise at the end of the injection vs control [Pa]":
-                float(mid[k_end] - ctrl[0][k_end]) if covered else math.nan,
+                float(rise_c[k_end]) if covered else math.nan,
             "CSF pressure rise at the FM at the end of the injection vs control [Pa]":
                 float(mid_fm[k_end] - ctrl[1][k_end]) if covered else math.nan,
             "drift of the control's ICP envelope mean over the injection [Pa]":
                 float(ctrl[0][min(k_end, m - 1)] - base)}
-        after = (tm > t_end) & (np.arange(len(tm)) < m)
+        after = tm[:m] > t_end
         if after.sum() >= 20:
-            rise_t = (mid - np.pad(ctrl[0], (0, max(0, len(mid) - m)))[:len(mid)])[after]
-            vs_control["recovery fit vs control"] = exponential_fit(tm[after], rise_t, t_end)
-            vs_control["recovery fit vs control, towards 0"] = exponential_fit(tm[after], rise_t, t_end, 0.0)
+            vs_control["recovery fit vs control"] = exponential_fit(tm[:m][after], rise_c[after], t_end)
+            vs_control["recovery fit vs control, towards 0"] = exponential_fit(
+                tm[:m][after], rise_c[after], t_end, 0.0)
             if covered:
                 # how much of the rise is gone by the last cycle both runs cover
-                rise_last = float(mid[m - 1] - ctrl[0][m - 1])
-                rise_end = float(mid[k_end] - ctrl[0][k_end])
-                vs_control["ICP rise at the last common cycle vs control [Pa]"] = rise_last
-                vs_control["fraction of the rise recovered by then"] = 1.0 - rise_last / rise_end
+                vs_control["ICP rise at the last common cycle vs control [Pa]"] = float(rise_c[-1])
+                vs_control["fraction of the rise recovered by then"] = 1.0 - float(rise_c[-1] / rise_c[k_end])
                 # the valve's duty: what it absorbs over the relaxation against an
                 # always-open valve at the same mean CSF pressure rise (beta * rise)
                 fm_rise = float(np.mean((mid_fm[:m] - ctrl[1][:m])[after]))
