@@ -94,35 +94,38 @@ NEWTON_MARGIN = 0.1
 MIN_RESTART = 30
 
 
-def krylov_bytes(n, N, restart, capacity, max_iterations):
+def krylov_bytes(n, restart, capacity, max_iterations, ranks=1):
     """Peak bytes of the matrix-free variant on one process (the model that
     :func:`krylov_plan` bounds): the store (``Z``, ``Q``: ``2 n (capacity +
     1)`` doubles, one spare column) plus the larger of the GMRES cycle
     (PETSc's ``restart + 3`` basis vectors, rhs and solution, two Hessenberg
     matrices) and a store update of ``p = min(capacity, max_iterations + 1)``
-    new pairs (two transient ``N x p`` blocks on rank 0: the MPI gather's parts
-    and their concatenation, then that and LAPACK's QR copy, then a permuted
-    block and its triangular solve; and up to five ``p x p`` matrices: R, the
-    Gram matrix, its reduction, its Cholesky factor, one spare). ``n``: local
-    interface rows, ``N``: global."""
+    new pairs (two transient ``n x p`` blocks: LAPACK's QR copy of the local
+    rows, then a permuted block and its triangular solve; up to five ``p x p``
+    matrices: R, the Gram matrix, its reduction, its Cholesky factor, one
+    spare; and on rank 0 of a parallel run the ``ranks`` stacked ``p x p``
+    triangles of the distributed QR three times: the gather's parts, their
+    concatenation, LAPACK's copy). ``n``: the local interface rows."""
     cycle = 8 * n * (restart + 5) + 16 * (restart + 2) * (restart + 1)
     p = min(capacity, max_iterations + 1)
-    update = 16 * N * p + 40 * p * p
+    stacked = 24 * ranks * p * p if ranks > 1 else 0
+    update = 16 * n * p + 40 * p * p + stacked
     return 16 * n * (capacity + 1) + max(cycle, update)
 
 
-def krylov_plan(n, N, memory_mb, max_iterations, max_recycled):
+def krylov_plan(n, N, memory_mb, max_iterations, max_recycled, ranks=1):
     """(restart, capacity): the GMRES restart length (at most half of
     ``memory_mb``, ``max_iterations`` if it fits) and the store's pair
     capacity (the rest, at most ``max_recycled``; 0: no recycling) so that
-    :func:`krylov_bytes` stays under ``memory_mb`` MiB. Raises ValueError
-    (naming the sizes) when not even a cycle of ``MIN_RESTART`` fits."""
+    :func:`krylov_bytes` stays under ``memory_mb`` MiB. ``n``: local rows,
+    ``N``: global. Raises ValueError (naming the sizes) when not even a cycle
+    of ``MIN_RESTART`` fits."""
     limit = memory_mb * 2.0 ** 20
     m_max = max(1, min(max_iterations, N + 1))
     m_min = min(MIN_RESTART, m_max)
 
     def cycle(m):
-        return krylov_bytes(n, N, m, 0, max_iterations)
+        return krylov_bytes(n, m, 0, max_iterations, ranks)
 
     if cycle(m_min) > limit / 2:
         raise ValueError(
@@ -138,9 +141,25 @@ def krylov_plan(n, N, memory_mb, max_iterations, max_recycled):
     lo, hi = 0, max_recycled              # largest store that fits in the rest
     while lo < hi:
         mid = (lo + hi + 1) // 2
-        ok = krylov_bytes(n, N, restart, mid, max_iterations) <= limit
+        ok = krylov_bytes(n, restart, mid, max_iterations, ranks) <= limit
         lo, hi = (mid, hi) if ok else (lo, mid - 1)
     return restart, lo
+
+
+def row_triangle(A):
+    """The ``p x p`` triangle R of ``A = QR`` (unpivoted; ``A`` itself when it
+    has no more rows than columns): the same column norms and inner products
+    as ``A``, in at most ``p`` rows."""
+    from scipy.linalg import get_lapack_funcs
+    n, p = A.shape
+    if n <= p:
+        return A
+    geqrf, = get_lapack_funcs(("geqrf",), (A,))
+    lwork = int(geqrf(A, lwork=-1)[2][0].real)
+    f, _, _, err = geqrf(A, lwork=max(lwork, 1), overwrite_a=False)
+    if err != 0:
+        raise FloatingPointError(f"interface-newton: QR failed (info {err})")
+    return np.triu(f[:p])
 
 
 def _max():
@@ -253,7 +272,7 @@ class InterfaceNewton(Acceleration):
             # the largest share of rows plans for every rank: one restart, one capacity
             self.gmres_restart, self.store_capacity = krylov_plan(
                 max(self._rows.counts), self._rows.total, self.krylov_memory_mb,
-                self.gmres_max_iterations, self.max_recycled)
+                self.gmres_max_iterations, self.max_recycled, len(self._rows.counts))
             N = self._rows.total
             if self.gmres_restart < min(self.gmres_max_iterations, N + 1) or \
                     self.store_capacity < self.max_recycled:
@@ -388,9 +407,23 @@ class InterfaceNewton(Acceleration):
 
     def _independent_columns(self, A):
         """(R, perm): the numerically independent columns ``perm`` of the
-        distributed ``A`` and the R of their pivoted QR (rank 0, broadcast)."""
+        distributed ``A`` and the R of their pivoted QR (rank 0, broadcast).
+
+        Parallel runs reduce each rank's rows to the triangle of their
+        (unpivoted) QR first and take the pivoted QR of the stacked triangles
+        on rank 0: ``A = diag(Q_i) [R_1; R_2; ...]``, and an orthogonal factor
+        on the left changes no column norm, which is all that geqp3's pivoting
+        looks at, so the result is a pivoted QR of ``A`` itself. Rank 0 then
+        holds ``ranks x p x p`` values instead of all ``N x p`` rows (8.3 GB at
+        p ~ 1,900 in 3D)."""
         from scipy.linalg import get_lapack_funcs
-        g = self._rows.gather(A)
+        if self._rows.comm is None:
+            g = A
+        else:
+            local = row_triangle(A)
+            parts = self._rows.comm.gather(local, root=0)
+            g = np.concatenate(parts, axis=0) if self._rows.rank == 0 else None
+            del parts, local
         info = None
         if g is not None:
             # LAPACK geqp3 as scipy.linalg.qr(pivoting=True) calls it (optimal
@@ -507,8 +540,8 @@ class InterfaceNewton(Acceleration):
         restart = min(maxit, self.gmres_restart)
         if ksp.getConvergedReason() < 0 and restart < maxit:
             # the limit made GMRES restart, and restarted GMRES can stagnate
-            need = krylov_bytes(max(self._rows.counts), N, maxit, self.store_capacity,
-                                self.gmres_max_iterations) / 2 ** 20
+            need = krylov_bytes(max(self._rows.counts), maxit, self.store_capacity,
+                                self.gmres_max_iterations, len(self._rows.counts)) / 2 ** 20
             logging.getLogger("couplers").warning(
                 "interface-newton: GMRES(%d) stopped after %d iterations above its target "
                 "(restarted by krylov_memory_mb = %g MiB; %.0f MiB would run it unrestarted)",

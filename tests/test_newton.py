@@ -264,7 +264,7 @@ def test_matrix_free_memory_stays_under_krylov_memory_mb(monkeypatch, caplog):
     n = sch.layout.size
     # the plan is tighter than what the unlimited run used: both mechanisms act
     assert acc.gmres_restart < first_free and acc.store_capacity < first_free
-    assert newton_module.krylov_bytes(n, n, acc.gmres_restart, acc.store_capacity,
+    assert newton_module.krylov_bytes(n, acc.gmres_restart, acc.store_capacity,
                                       acc.gmres_max_iterations) <= limit_mb * 2 ** 20
     restarts.clear()
     tracemalloc.start()
@@ -310,3 +310,32 @@ def test_krylov_memory_too_small_for_one_gmres_cycle_is_refused():
         newton_scheme(system, "parallel", newton(jacobian="matrix-free", krylov_memory_mb=0.01))
     with pytest.raises(ValueError, match="krylov_memory_mb"):
         newton(jacobian="matrix-free", krylov_memory_mb=0)
+
+
+def test_pivoted_qr_of_stacked_row_triangles_is_that_of_the_whole():
+    """The store update's distributed QR (couplers.newton.row_triangle): each
+    rank's rows reduced to their QR triangle, the triangles stacked and
+    factorised with pivoting. An orthogonal factor keeps the column norms on
+    which geqp3 pivots, so the pivots and |R| are those of the whole block,
+    computed here with scipy on the undistributed rows. Columns 3 and 7 are
+    combinations of others (the dependent pairs the update must drop); blocks
+    of 40, 3 (fewer rows than columns: sent as they are) and 57 rows.
+    Tolerance: both are backward stable QRs of a matrix with cond ~1e2 on the
+    independent columns, so R agrees to ~1e-14 relative; 1e-10 fails for any
+    wrong pivot or a lost row block (O(1) changes)."""
+    from scipy.linalg import qr
+    from couplers.newton import row_triangle
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal((100, 10)) * np.logspace(0, 2, 10)
+    A[:, 3] = A[:, 0] - 2 * A[:, 5]
+    A[:, 7] = 0.5 * A[:, 1]
+    stacked = np.vstack([row_triangle(np.asfortranarray(A[a:b]))
+                         for a, b in ((0, 40), (40, 43), (43, 100))])
+    assert stacked.shape == (23, 10)
+    _, R_whole, perm_whole = qr(A, mode="economic", pivoting=True)
+    _, R_stack, perm_stack = qr(stacked, mode="economic", pivoting=True)
+    assert list(perm_stack) == list(perm_whole)
+    scale = abs(R_whole[0, 0])
+    d = np.abs(np.diag(R_stack))   # two dependent columns: two pivots at round-off
+    assert np.all(d[:8] > 1e-3 * scale) and np.all(d[8:] < 1e-12 * scale), d / scale
+    assert np.max(np.abs(np.abs(R_stack[:10]) - np.abs(R_whole))) <= 1e-10 * scale
