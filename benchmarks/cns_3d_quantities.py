@@ -77,10 +77,10 @@ def main():
     rows = compare(read(args.reference), runs)
     steps = min(len(r["step"]) for r in runs.values())
     print(f"{steps} common steps; diff = max |run - reference| / reference swing")
-    print(f"{'quantity':42s} {'ref swing':>11s} " + " ".join(f"{n + ' swing':>14s} {'diff':>7s}" for n in names))
-    for row in rows:
+    print(f"{'quantity':42s} {'ref swing':>11s} " + " ".join(f"{n + ' swing':>14s} {'diff':>9s}" for n in names))
+    for row in rows:  # %g: a partitioned run against its monolithic reference differs by ~1e-7
         print(f"{row['quantity']:42s} {row['reference_swing']:11.4e} " + " ".join(
-            f"{row[n + '_swing']:14.4e} {row[n + '_diff']:7.3f}" for n in names))
+            f"{row[n + '_swing']:14.4e} {row[n + '_diff']:9.3g}" for n in names))
     stem = Path(args.output) if args.output else Path(args.runs[0]).parent / "vs_reference"
     write_table(rows, stem)
     plot(read(args.reference), runs, stem.with_suffix(".png"), "reference")

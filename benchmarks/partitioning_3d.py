@@ -14,9 +14,10 @@ RINFOG(3) (flops of the elimination).
     mpirun -n 2 .venv-py3.11/bin/python benchmarks/partitioning_3d.py --child monolithic --refinement -2
 
 ``--steps`` counts the steps timed after the first one (which holds the
-factorisations); the partitioned steps run the coupling of the config
-(IQN-ILS with the whole memory), ``--set`` overrides it, e.g.
-``--set solver.max_iterations=50``.
+factorisations); ``--steps -1`` factorises and times no step. The
+partitioned steps run the coupling of the config (interface Newton with
+GMRES on J v products: the first step from rest takes ~1,900 products, about
+15 min on one core), ``--set`` overrides it.
 """
 from __future__ import annotations
 
@@ -184,7 +185,7 @@ def main():
     ap.add_argument("--refinements", type=int, nargs="*", default=[-2])
     ap.add_argument("--solvers", nargs="*", default=["monolithic", "partitioned"],
                     choices=("monolithic", "partitioned"))
-    ap.add_argument("--steps", type=int, default=2, help="steps timed after the first")
+    ap.add_argument("--steps", type=int, default=2, help="steps timed after the first (-1: none, factorisations only)")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--output", default="results/benchmarks/partitioning_3d")
     ap.add_argument("--analysis", type=int, nargs="*", default=[], metavar="REFINEMENT",
