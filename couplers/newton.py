@@ -409,21 +409,23 @@ class InterfaceNewton(Acceleration):
         """(R, perm): the numerically independent columns ``perm`` of the
         distributed ``A`` and the R of their pivoted QR (rank 0, broadcast).
 
-        Parallel runs reduce each rank's rows to the triangle of their
-        (unpivoted) QR first and take the pivoted QR of the stacked triangles
+        Each rank's rows are reduced to the triangle of their (unpivoted,
+        blocked) QR first and the pivoted QR is taken of the stacked triangles
         on rank 0: ``A = diag(Q_i) [R_1; R_2; ...]``, and an orthogonal factor
         on the left changes no column norm, which is all that geqp3's pivoting
         looks at, so the result is a pivoted QR of ``A`` itself. Rank 0 then
         holds ``ranks x p x p`` values instead of all ``N x p`` rows (8.3 GB at
-        p ~ 1,900 in 3D)."""
+        p ~ 1,900 in 3D), and the slow, column-by-column pivoting runs on
+        ``p`` rows instead of ``N``."""
         from scipy.linalg import get_lapack_funcs
+        local = row_triangle(A)
         if self._rows.comm is None:
-            g = A
+            g = local
         else:
-            local = row_triangle(A)
             parts = self._rows.comm.gather(local, root=0)
             g = np.concatenate(parts, axis=0) if self._rows.rank == 0 else None
-            del parts, local
+            del parts
+        del local
         info = None
         if g is not None:
             # LAPACK geqp3 as scipy.linalg.qr(pivoting=True) calls it (optimal
