@@ -12,9 +12,11 @@ validated config, process count, file name, size and SHA-256) and
 * attribute ``state``: JSON of the absorption valve's state and the time
   loop's bookkeeping (iterations per step, wall time per participant).
 
-The file is built in memory, written under a temporary name and renamed; the
-manifest is replaced after it, and only then is the older file removed: a
-run killed at any moment leaves a manifest that points to a complete file.
+The file is written under a temporary name (straight to disk: the coupler
+state can be GBs, so it is never copied into an in-memory file), synced and
+renamed; the manifest is replaced after it, and only then is the older file
+removed: a run killed at any moment leaves a manifest that points to a
+complete file.
 A checkpoint is trusted like code (the coupler state is a pickle).
 """
 from __future__ import annotations
@@ -106,44 +108,92 @@ def _bcast_error(comm, err):
         raise err
 
 
+#: bytes per message when a rank's coupler state is sent to rank 0 (MPI counts are ints)
+_CHUNK = 1 << 28
+
+
 def save(outdir: Path, cfg: dict, problem, solver, step: int, time: float, loop_state: dict) -> Path:
     """Write the checkpoint after ``step`` completed steps at ``time`` [s].
-    Collective; rank 0 writes. Returns the file's path. An OSError (disk full,
-    ...) is raised on every rank; the previous checkpoint then stays valid."""
+    Collective; rank 0 writes, straight into a temporary file: the coupler's
+    state (interface Newton's Krylov store: GBs in 3D) is held once on its
+    own rank and sent to rank 0 one rank at a time, in chunks, never
+    gathered or copied into an in-memory file. An OSError (disk full, ...)
+    on rank 0 is kept while the collective part goes on, then raised on
+    every rank; the previous checkpoint then stays valid."""
+    import h5py
     comm = problem.comm
     outdir = Path(outdir)
-    buf = io.BytesIO() if comm.rank == 0 else None
-    f = None
+    path = outdir / "checkpoints" / f"step_{step:06d}.h5"
+    tmp = path.with_name(path.name + ".tmp")
+    f, real, err = None, None, None
+
+    def sink():  # rank 0 after a failed write: takes the data so the collectives go on
+        return h5py.File(io.BytesIO(), "w")
+
+    def group(name):
+        nonlocal f, err
+        try:
+            return f.require_group(name)
+        except OSError as exc:
+            err, f = err or exc, sink()
+            return f.require_group(name)
+
     if comm.rank == 0:
-        import h5py
-        f = h5py.File(buf, "w")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            f = real = h5py.File(tmp, "w")
+        except OSError as exc:
+            err, f = exc, sink()
     for name, sub in problem.subsolvers.items():
-        sub.save_checkpoint(f.create_group(f"subsolvers/{name}") if f else None)
+        g = group(f"subsolvers/{name}") if comm.rank == 0 else None
+        try:
+            sub.save_checkpoint(g)
+        except OSError as exc:  # rank 0's write, after the subsolver's gather
+            err, f = err or exc, sink()
     scheme = getattr(solver, "scheme", None)
     blob = pickle.dumps(scheme.state_dict() if scheme is not None else None,
                         protocol=pickle.HIGHEST_PROTOCOL)
-    blobs = comm.gather(blob, root=0)
-    path = outdir / "checkpoints" / f"step_{step:06d}.h5"
-    err = None
+    sizes = comm.gather(len(blob), root=0)
+    if comm.rank == 0:
+        coupler = group("coupler")
+        for r, size in enumerate(sizes):
+            try:
+                ds = coupler.create_dataset(f"rank{r}", (size,), dtype=np.uint8)
+            except OSError as exc:
+                err, f = err or exc, sink()
+                ds = None
+            if r == 0:
+                if ds is not None:
+                    ds[:] = np.frombuffer(blob, dtype=np.uint8)
+                continue
+            buf = np.empty(min(_CHUNK, size), dtype=np.uint8)
+            for off in range(0, size, _CHUNK):
+                n = min(_CHUNK, size - off)
+                comm.Recv(buf[:n], source=r, tag=11)
+                if ds is not None:
+                    try:
+                        ds[off:off + n] = buf[:n]
+                    except OSError as exc:
+                        err, ds = err or exc, None
+    else:
+        data = np.frombuffer(blob, dtype=np.uint8)
+        for off in range(0, len(blob), _CHUNK):
+            comm.Send(data[off:off + _CHUNK], dest=0, tag=11)
+    del blob
     if comm.rank == 0:
         try:
-            g = f.create_group("coupler")
-            for r, b in enumerate(blobs):
-                g.create_dataset(f"rank{r}", data=np.frombuffer(b, dtype=np.uint8))
+            if err is not None:
+                raise err
             valve = problem.valve.state_dict() if problem.valve is not None else None
             f.attrs["state"] = json.dumps({"step": step, "time": time, "valve": valve, **loop_state})
             f.close()
-            data = buf.getbuffer()
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(path.name + ".tmp")
-            with open(tmp, "wb") as fh:
-                fh.write(data)
-                fh.flush()
+            with open(tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
+            size, digest = _size_and_hash(tmp)
             os.replace(tmp, path)
             manifest = {"format": FORMAT, "step": step, "time": time,
                         "file": path.relative_to(outdir).as_posix(),
-                        "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest(),
+                        "bytes": size, "sha256": digest,
                         "processes": comm.size, "solver": cfg["solver"]["kind"],
                         "config": storable_config(cfg)}
             mtmp = outdir / (MANIFEST + ".tmp")
@@ -154,23 +204,40 @@ def save(outdir: Path, cfg: dict, problem, solver, step: int, time: float, loop_
                     old.unlink()
         except OSError as exc:
             err = exc
+            for h in (f, real):
+                try:
+                    h.close()
+                except Exception:  # noqa: BLE001  (already closed or never opened)
+                    pass
+            tmp.unlink(missing_ok=True)
     _bcast_error(comm, err)
     return path
 
 
-def _read_verified(outdir: Path, manifest: dict) -> bytes:
+def _size_and_hash(path: Path) -> tuple[int, str]:
+    h, size = hashlib.sha256(), 0
+    with open(path, "rb") as fh:
+        while chunk := fh.read(1 << 24):
+            h.update(chunk)
+            size += len(chunk)
+    return size, h.hexdigest()
+
+
+def _verified(outdir: Path, manifest: dict) -> Path:
+    """The checkpoint file, checked against the manifest's size and SHA-256
+    (read in chunks, never whole)."""
     path = Path(outdir) / manifest["file"]
     try:
-        data = path.read_bytes()
+        size, digest = _size_and_hash(path)
     except OSError as exc:
         raise CheckpointError(f"checkpoint file {path} is unreadable: {exc}") from exc
-    if len(data) != manifest["bytes"]:
-        raise CheckpointError(f"checkpoint file {path} is truncated or was changed: {len(data)} "
+    if size != manifest["bytes"]:
+        raise CheckpointError(f"checkpoint file {path} is truncated or was changed: {size} "
                               f"bytes, the manifest records {manifest['bytes']}")
-    if hashlib.sha256(data).hexdigest() != manifest["sha256"]:
+    if digest != manifest["sha256"]:
         raise CheckpointError(f"checkpoint file {path} is corrupt: its SHA-256 differs from the "
                               "one recorded when it was written")
-    return data
+    return path
 
 
 def verify(outdir: Path, manifest: dict, comm):
@@ -179,7 +246,7 @@ def verify(outdir: Path, manifest: dict, comm):
     err = None
     if comm.rank == 0:
         try:
-            _read_verified(outdir, manifest)
+            _verified(outdir, manifest)
         except CheckpointError as exc:
             err = exc
     _bcast_error(comm, err)
@@ -191,7 +258,7 @@ def _open(outdir: Path, manifest: dict, comm):
     if comm.rank == 0:
         try:
             import h5py
-            f = h5py.File(io.BytesIO(_read_verified(outdir, manifest)), "r")
+            f = h5py.File(_verified(outdir, manifest), "r")
         except CheckpointError as exc:
             err = exc
         except OSError as exc:  # h5py refuses it although the hash matched
@@ -229,15 +296,18 @@ def load(outdir: Path, manifest: dict, problem, solver) -> dict:
                               f"process(es), this run has {comm.size}: the coupler's state is "
                               f"split by process, so resume with mpirun -n {manifest['processes']}")
     f = _open(outdir, manifest, comm)
-    _load_subsolvers(f, problem, where)
     state, blobs, err = None, None, None
-    if comm.rank == 0:
-        try:
-            state = json.loads(f.attrs["state"])
-            blobs = [bytes(np.asarray(f[f"coupler/rank{r}"])) for r in range(manifest["processes"])]
-        except (KeyError, ValueError, OSError) as exc:
-            err = CheckpointError(f"checkpoint {where} is incomplete: {exc}")
-        f.close()
+    try:
+        _load_subsolvers(f, problem, where)
+        if comm.rank == 0:
+            try:
+                state = json.loads(f.attrs["state"])
+                blobs = [bytes(np.asarray(f[f"coupler/rank{r}"])) for r in range(manifest["processes"])]
+            except (KeyError, ValueError, OSError) as exc:
+                err = CheckpointError(f"checkpoint {where} is incomplete: {exc}")
+    finally:
+        if f is not None:
+            f.close()
     _bcast_error(comm, err)
     state = comm.bcast(state, root=0)
     if scheme is not None:

@@ -314,3 +314,63 @@ def test_too_little_free_space_is_refused_before_the_time_loop(tmp_path, monkeyp
     with pytest.raises(timeloop.OutputError, match=r"not enough free space .* 0\.0 MB free"):
         _run(_box(tmp_path))
     assert not (tmp_path / "quantities.csv").exists()
+
+
+
+CHECKPOINT_RANKS = """
+import pickle, sys, numpy as np
+from pathlib import Path
+from mpi4py import MPI
+import partitioned.checkpoint as ckpt
+ckpt._CHUNK = 1000     # a rank's state spans many messages
+comm = MPI.COMM_WORLD
+out = Path(sys.argv[1])
+
+def state(rank):       # a Krylov-store-like state, different on every rank
+    return {"rank": rank, "Z": np.arange(3000.0 + 700 * rank).reshape(-1, 2) * (rank + 1)}
+
+class Scheme:
+    def state_dict(self):
+        return state(comm.rank)
+    def load_state_dict(self, d):
+        self.loaded = d
+
+class Problem:
+    subsolvers, valve, time = {}, None, 0.0
+Problem.comm = comm
+solver = type("Solver", (), {})()
+solver.scheme = Scheme()
+cfg = {"solver": {"kind": "partitioned"}, "scene": {"name": "ranks"}}
+ckpt.save(out, cfg, Problem(), solver, 3, 0.5, {"iterations": [2, 2, 2]})
+manifest = ckpt.read_manifest(out)
+back = Scheme()
+solver.scheme = back
+loop = ckpt.load(out, manifest, Problem(), solver)
+mine = state(comm.rank)
+assert back.loaded["rank"] == comm.rank and np.array_equal(back.loaded["Z"], mine["Z"]), comm.rank
+assert loop["iterations"] == [2, 2, 2] and manifest["processes"] == comm.size
+if comm.rank == 0:
+    import h5py
+    with h5py.File(out / manifest["file"], "r") as f:
+        for r in range(comm.size):
+            d = pickle.loads(bytes(np.asarray(f[f"coupler/rank{r}"])))
+            assert d["rank"] == r and np.array_equal(d["Z"], state(r)["Z"]), r
+print("ok", comm.rank)
+"""
+
+
+@pytest.mark.mpi
+def test_parallel_checkpoint_holds_every_ranks_coupler_state(tmp_path):
+    """mpirun -n 2: checkpoint.save sends each rank's coupler state to rank 0
+    in chunks (forced to 1,000 bytes, so a state spans many messages) and
+    writes it straight to the file; load gives every rank its own state back,
+    exactly (the states differ per rank in size and content)."""
+    script = tmp_path / "ranks.py"
+    script.write_text(CHECKPOINT_RANKS)
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
+               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", PYTHONPATH=str(ROOT))
+    proc = subprocess.run(["mpirun", "--oversubscribe", "-n", "2", sys.executable, str(script),
+                           str(tmp_path / "out")], env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert sorted(proc.stdout.split()) == ["0", "1", "ok", "ok"]
