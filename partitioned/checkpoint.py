@@ -163,8 +163,11 @@ def save(outdir: Path, cfg: dict, problem, solver, step: int, time: float, loop_
                 err, f = err or exc, sink()
                 ds = None
             if r == 0:
-                if ds is not None:
-                    ds[:] = np.frombuffer(blob, dtype=np.uint8)
+                try:
+                    if ds is not None:
+                        ds[:] = np.frombuffer(blob, dtype=np.uint8)
+                except OSError as exc:  # the other ranks are sending: keep receiving
+                    err = err or exc
                 continue
             buf = np.empty(min(_CHUNK, size), dtype=np.uint8)
             for off in range(0, size, _CHUNK):
