@@ -17,7 +17,7 @@ RINFOG(3) (flops of the elimination).
 factorisations); ``--steps -1`` factorises and times no step. The
 partitioned steps run the coupling of the config (interface Newton with
 GMRES on J v products: the first step from rest takes ~1,900 products, about
-15 min on one core), ``--set`` overrides it.
+23 min on one core), ``--set`` overrides it.
 """
 from __future__ import annotations
 

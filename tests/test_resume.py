@@ -316,7 +316,6 @@ def test_too_little_free_space_is_refused_before_the_time_loop(tmp_path, monkeyp
     assert not (tmp_path / "quantities.csv").exists()
 
 
-
 CHECKPOINT_RANKS = """
 import pickle, sys, numpy as np
 from pathlib import Path
