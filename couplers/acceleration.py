@@ -38,6 +38,7 @@ import numpy as np
 from ._comm import Reducer
 from .layout import RowDistribution
 from .qr import HARD_DEPENDENCE, DistributedQR
+from .state import rows
 
 #: scale used for a field that is exactly zero and has a zero tolerance
 _TINY = 1e-300
@@ -330,7 +331,7 @@ class _Columns:
         """Copies of the slots in use, so that a restart computes in the same
         slots (the same summation order: bit-identical continuation)."""
         hw = self._hw
-        return {"V": self.V[:, :hw].copy(), "W": self.W[:, :hw].copy(),
+        return {"V": rows(self.V[:, :hw].copy()), "W": rows(self.W[:, :hw].copy()),
                 "step": self.step[:hw].copy(), "serial": self.serial[:hw].copy(),
                 "order": list(self.order)}
 
@@ -528,7 +529,7 @@ class BaseQNAcceleration(Acceleration):
         d.update(cols=self._cols.state(), serial=self._serial,
                  total_filtered=self.total_filtered)
         if self.scaling == "frozen":  # the factors themselves: rebuilding rounds differently
-            d.update(Q=self._qr.Q.copy(), R=self._qr.R.copy())
+            d.update(Q=rows(self._qr.Q.copy()), R=self._qr.R.copy())
         return d
 
     def load_state_dict(self, d):
@@ -652,15 +653,17 @@ class IQNIMVJ(BaseQNAcceleration):
 
     def state_dict(self):
         d = super().state_dict()
-        d.update(J=None if self._J is None else self._J.copy(),
-                 chunks=[(Wt.copy(order="K"), Z.copy(order="K")) for Wt, Z in self._chunks])
+        # Z (m x local entries) is stored as Z^T, so that its rows are the entries
+        d.update(J=rows(None if self._J is None else self._J.copy(), columns_too=True),
+                 chunks=[(rows(Wt.copy(order="K")), rows(Z.T.copy(order="K")))
+                         for Wt, Z in self._chunks])
         return d
 
     def load_state_dict(self, d):
         super().load_state_dict(d)
         self._J = None if d["J"] is None else np.array(d["J"], dtype=np.float64)
-        self._chunks = [(np.array(Wt, dtype=np.float64), np.array(Z, dtype=np.float64))
-                        for Wt, Z in d["chunks"]]
+        self._chunks = [(np.array(Wt, dtype=np.float64), np.array(Zt, dtype=np.float64).T)
+                        for Wt, Zt in d["chunks"]]
 
 
 # ------------------------------------------------------------------ factory

@@ -83,6 +83,7 @@ import numpy as np
 
 from .acceleration import Acceleration
 from .layout import RowDistribution
+from .state import rows
 
 JACOBIANS = ("assembled", "matrix-free")
 
@@ -205,6 +206,29 @@ def _gmres_solver(A, comm, atol, maxit, restart):
     ksp.getPC().setType("none")
     ksp.setTolerances(rtol=1e-300, atol=atol, divtol=1e300, max_it=maxit)
     return ksp
+
+
+class _Deflated:
+    """PETSc Python matrix of (I - QQᵀ) Â for GMRES: ``apply(v)`` = Â v; the
+    first ``room`` products are recorded into the store ``st`` after its k
+    columns (column k is kept for the solution's pair)."""
+
+    def __init__(self, apply, reducer, st, room: int):
+        self.apply, self.reducer, self.room = apply, reducer, room
+        self.k = st["k"]
+        self.Q, self.Zs, self.Qs = st["Q"][:, :self.k], st["Z"], st["Q"]
+        self.recorded = 0
+
+    def mult(self, mat, x, y):
+        v = x.getArray(readonly=True)
+        av = self.apply(v)
+        if self.recorded < self.room:
+            j = self.k + 1 + self.recorded
+            self.Zs[:, j], self.Qs[:, j] = v, av
+            self.recorded += 1
+        if self.Q.shape[1]:
+            av = av - self.Q @ self.reducer.sum(self.Q.T @ av)
+        y.setArray(av)
 
 
 class InterfaceNewton(Acceleration):
@@ -511,25 +535,10 @@ class InterfaceNewton(Acceleration):
         c = self._rows.comm
         comm = PETSc.COMM_SELF if c is None else PETSc.Comm(c)
         n, N = self.layout.size, self._rows.total
-        apply, reducer = self._apply, self.reducer
         k = st["k"]
-        Q, Zs, Qs = st["Q"][:, :k], st["Z"], st["Q"]
-        room = max(0, self.store_capacity - k - 1)
-        recorded = [0]
-
-        class Deflated:
-            def mult(self, mat, x, y):
-                v = x.getArray(readonly=True)
-                av = apply(v[:, None], w)[:, 0]
-                if recorded[0] < room:
-                    j = k + 1 + recorded[0]
-                    Zs[:, j], Qs[:, j] = v, av
-                    recorded[0] += 1
-                if Q.shape[1]:
-                    av = av - Q @ reducer.sum(Q.T @ av)
-                y.setArray(av)
-
-        A = PETSc.Mat().createPython(((n, N), (n, N)), Deflated(), comm=comm)
+        op = _Deflated(lambda v: self._apply(v[:, None], w)[:, 0], self.reducer, st,
+                       room=max(0, self.store_capacity - k - 1))
+        A = PETSc.Mat().createPython(((n, N), (n, N)), op, comm=comm)
         A.setUp()
         # at most N products: beyond that GMRES only circles in round-off
         maxit = min(self.gmres_max_iterations, N - k + 1)
@@ -551,7 +560,7 @@ class InterfaceNewton(Acceleration):
         e = xv.getArray(readonly=True).copy()
         for o in (ksp, A, bv, xv):
             o.destroy()
-        return e, 1 + recorded[0]
+        return e, 1 + op.recorded
 
     # -------------------------------------------------------------- info
     def info(self):
@@ -565,7 +574,7 @@ class InterfaceNewton(Acceleration):
         if self.jacobian == "matrix-free":
             # views, not copies: a store's first k columns never change once
             # appended (updates write only the columns after them)
-            d["stores"] = [(k, {n: st[n][:, :st["k"]] for n in ("Z", "Q")})
+            d["stores"] = [(k, {n: rows(st[n][:, :st["k"]]) for n in ("Z", "Q")})
                            for k, st in self._stores.items()]
         return d
 

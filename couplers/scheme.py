@@ -12,6 +12,7 @@ import numpy as np
 
 from ._comm import Reducer, default_comm
 from .acceleration import Acceleration
+from .state import rows
 from .convergence import (Convergence, CouplingDiverged, CouplingError,
                           CouplingNotConverged)
 from .layout import FieldLayout
@@ -20,7 +21,7 @@ from .participant import Participant
 
 logger = logging.getLogger("couplers")
 
-_STATE_VERSION = 1
+_STATE_VERSION = 2
 
 
 def _readonly(a):
@@ -474,14 +475,15 @@ class CouplingScheme:
 
     # --------------------------------------------------------------- state
     def state_dict(self) -> dict:
-        """This rank's restart state (call between steps): interface data,
-        extrapolation history, step count and the acceleration's memory.
-        Arrays are copies; the dict pickles."""
-        cp = lambda a: None if a is None else np.array(a, copy=True)  # noqa: E731
+        """This rank's restart state (call between steps): the coupled
+        fields' values (packed), extrapolation history, step count and the
+        acceleration's memory. Arrays are copies; the dict pickles; arrays
+        over the interface entries are marked :func:`~couplers.state.rows`
+        (read-only fields are constant data and are not part of it)."""
         return {"version": _STATE_VERSION, "kind": self.kind,
                 "coupled_fields": list(self.coupled_fields),
-                "values": {f: cp(v) for f, v in self._values.items()},
-                "previous_x": cp(self._previous_x),
+                "values": rows(self.layout.pack(self._values)),
+                "previous_x": rows(None if self._previous_x is None else self._previous_x.copy()),
                 "steps_done": self.steps_done,
                 "acceleration": self.acceleration.state_dict()}
 
@@ -492,7 +494,11 @@ class CouplingScheme:
             raise ValueError(f"state of a {d['kind']} scheme over {d['coupled_fields']} "
                              f"loaded into a {self.kind} scheme over {self.coupled_fields}")
         cp = lambda a: None if a is None else np.array(a, dtype=np.float64, copy=True)  # noqa
-        self._values = {f: cp(v) for f, v in d["values"].items()}
+        values = np.asarray(d["values"], dtype=np.float64)
+        if values.shape != (self.layout.size,):
+            raise ValueError(f"stored interface data of {values.shape[0]} entries, this "
+                             f"rank has {self.layout.size}")
+        self._values.update(self.layout.unpack(values))
         self._previous_x = cp(d["previous_x"])
         self.steps_done = int(d["steps_done"])
         self.acceleration.load_state_dict(d["acceleration"])

@@ -7,8 +7,12 @@ validated config, process count, file name, size and SHA-256) and
 * ``subsolvers/<name>``: each subsolver's :meth:`~subsolvers.base.Subsolver.save_checkpoint`
   (matched by dof labels and coordinates on load, so a mesh or dt mismatch is
   named by the subsolver);
-* ``coupler/rank<r>``: the partitioned scheme's ``state_dict()`` of every
-  process, pickled (whatever the scheme and its acceleration return);
+* ``coupler``: the partitioned scheme's ``state_dict()``: what every process
+  holds alike pickled once (``state``), and each process's interface rows
+  (secant pairs, Krylov stores, interface data: the arrays marked
+  :func:`couplers.state.rows`) as ``rank<r>/rows<i>`` with their entries'
+  ``label`` (field, component) and ``coordinates``, so that a run on another
+  partition or number of processes finds its entries again;
 * attribute ``state``: JSON of the absorption valve's state and the time
   loop's bookkeeping (iterations per step, wall time per participant).
 
@@ -31,8 +35,11 @@ from pathlib import Path
 
 import numpy as np
 
+from couplers.state import join_rows, split_refs, split_rows
+from foundation.dof_matching import match_labelled_points
+
 MANIFEST = "checkpoint.json"
-FORMAT = 1
+FORMAT = 2
 #: config keys a resumed run may change: they do not alter the steps already done
 RESUMABLE_CHANGES = ("time.end_time", "time.cycles", "output.directory", "output.field_interval",
                      "output.checkpoint_interval")
@@ -112,12 +119,141 @@ def _bcast_error(comm, err):
 _CHUNK = 1 << 28
 
 
+def _save_coupler(comm, group, state: dict, keys):
+    """Write a scheme's ``state_dict()`` into ``group`` (rank 0; ignored
+    elsewhere). Collective. What every rank holds alike is pickled once
+    (``state``); each rank's interface rows (the arrays marked
+    :func:`couplers.state.rows`) go to ``rank<r>/rows<i>``, beside the
+    entries' ``label`` and ``coordinates`` (``keys``), sent to rank 0 in slabs
+    of at most ``_CHUNK`` bytes and written as they arrive. An OSError of
+    rank 0 is raised after the collective part."""
+    skeleton, arrays = split_rows(state)
+    blob = pickle.dumps(skeleton, protocol=pickle.HIGHEST_PROTOCOL)
+    if len(set(comm.allgather(hashlib.sha256(blob).digest()))) > 1:
+        raise RuntimeError("the coupler's state differs between the ranks outside its interface "
+                           "rows: an acceleration returns a split array not marked as "
+                           "couplers.state.rows")
+    labels, coords = keys
+    mine = {"label": np.asarray(labels, dtype=np.int32), "coordinates": np.asarray(coords)}
+    mine.update({f"rows{i}": a for i, a in enumerate(arrays)})
+    err = None
+
+    def write(action, *args, **kw):   # rank 0: after a failed write, receive and drop
+        nonlocal err
+        if err is None and group is not None:
+            try:
+                return action(*args, **kw)
+            except OSError as exc:
+                err = exc
+        return None
+
+    if comm.rank == 0:
+        write(group.create_dataset, "state", data=np.frombuffer(blob, dtype=np.uint8))
+        write(group.attrs.__setitem__, "ranks", comm.size)
+    for r in range(comm.size):
+        if comm.rank not in (0, r):
+            continue
+        meta = {n: (a.shape, a.dtype.str, a.ndim > 1 and a.flags.f_contiguous
+                    and not a.flags.c_contiguous) for n, a in mine.items()}
+        if r != 0:
+            if comm.rank == r:
+                comm.send(meta, dest=0, tag=10)
+            else:
+                meta = comm.recv(source=r, tag=10)
+        for name, (shape, dtype, fortran) in meta.items():
+            ds = None
+            if comm.rank == 0:
+                ds = write(group.create_dataset, f"rank{r}/{name}", shape, dtype=dtype)
+                if ds is not None:
+                    write(ds.attrs.__setitem__, "fortran", bool(fortran))
+            row_bytes = np.dtype(dtype).itemsize * int(np.prod(shape[1:], dtype=np.int64))
+            per = max(1, _CHUNK // max(1, row_bytes))
+            for i0 in range(0, shape[0] if row_bytes else 0, per):
+                i1 = min(shape[0], i0 + per)
+                if comm.rank == r:
+                    slab = np.ascontiguousarray(mine[name][i0:i1])
+                    if r != 0:
+                        comm.Send(slab, dest=0, tag=11)
+                else:
+                    slab = np.empty((i1 - i0,) + tuple(shape[1:]), dtype=dtype)
+                    comm.Recv(slab, source=r, tag=11)
+                if comm.rank == 0 and ds is not None:
+                    write(ds.__setitem__, slice(i0, i1), slab)
+    if err is not None:
+        raise err
+
+
+def _load_coupler(comm, f, path: Path, keys, where: str) -> dict:
+    """A scheme's state for this rank from the checkpoint's ``coupler`` group
+    (``f``: the open file on rank 0): its entries found again among the stored
+    ones by label and coordinates (any partition, any number of processes),
+    their rows read by each rank from ``path`` in slabs. Collective;
+    CheckpointError on every rank if it does not fit."""
+    import h5py
+    parts = comm.gather(keys, root=0)
+    plan, orders, err = None, None, None
+    if comm.rank == 0:
+        try:
+            if "coupler" not in f:
+                raise CheckpointError(f"checkpoint {where} was written by a monolithic run: it "
+                                      "holds no coupler state")
+            g = f["coupler"]
+            skeleton = pickle.loads(bytes(np.asarray(g["state"])))
+            stored = range(int(g.attrs["ranks"]))
+            counts = [g[f"rank{s}/label"].shape[0] for s in stored]
+            order = match_labelled_points(
+                np.concatenate([np.asarray(g[f"rank{s}/label"]) for s in stored]),
+                np.concatenate([np.asarray(g[f"rank{s}/coordinates"]) for s in stored]),
+                np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
+                "the coupler state")
+            arrays = [(ref, g[f"rank0/rows{ref.index}"].shape[1:],
+                       bool(g[f"rank0/rows{ref.index}"].attrs["fortran"]))
+                      for ref in split_refs(skeleton)]
+            plan = (skeleton, np.cumsum([0] + counts), arrays, order)
+            bounds = np.cumsum([0] + [len(p[0]) for p in parts])
+            orders = [order[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+        except CheckpointError as exc:
+            err = exc
+        except (KeyError, ValueError, OSError, pickle.UnpicklingError) as exc:
+            err = CheckpointError(f"checkpoint {where}: the coupler state does not fit this "
+                                  f"run or is incomplete: {exc}")
+    _bcast_error(comm, err)
+    skeleton, offsets, arrays, order = comm.bcast(plan, root=0)
+    src = comm.scatter(orders, root=0)          # stored global index of each entry here
+    owner = np.searchsorted(offsets, src, side="right") - 1
+    mine = {}
+    h = f if comm.rank == 0 else h5py.File(path, "r")
+    try:
+        for ref, trailing, fortran in arrays:
+            out = np.empty((src.size,) + tuple(trailing))
+            row_bytes = out.itemsize * int(np.prod(trailing, dtype=np.int64))
+            per = max(1, _CHUNK // max(1, row_bytes))
+            for s in np.unique(owner):
+                sel = np.flatnonzero(owner == s)
+                j = src[sel] - offsets[s]
+                ds = h[f"coupler/rank{s}/rows{ref.index}"]
+                if np.array_equal(j, np.arange(j[0], j[0] + j.size)):   # the same partition
+                    out[sel] = ds[j[0]:j[0] + j.size]
+                    continue
+                for a in range(int(j.min()), int(j.max()) + 1, per):
+                    hit = (j >= a) & (j < a + per)
+                    if hit.any():
+                        out[sel[hit]] = ds[a:min(a + per, ds.shape[0])][j[hit] - a]
+            if ref.columns_too:        # columns: the stored global order -> this run's
+                out = out[:, order]
+            mine[ref.index] = np.asfortranarray(out) if fortran else out
+    finally:
+        if h is not f:
+            h.close()
+    return join_rows(skeleton, [mine[i] for i in sorted(mine)])
+
+
 def save(outdir: Path, cfg: dict, problem, solver, step: int, time: float, loop_state: dict) -> Path:
     """Write the checkpoint after ``step`` completed steps at ``time`` [s].
     Collective; rank 0 writes, straight into a temporary file: the coupler's
     state (interface Newton's Krylov store: GBs in 3D) is held once on its
-    own rank and sent to rank 0 one rank at a time, in chunks, never
-    gathered or copied into an in-memory file. An OSError (disk full, ...)
+    own rank and sent to rank 0 one rank at a time, in slabs, never
+    gathered, pickled whole or copied into an in-memory file. An OSError (disk full, ...)
     on rank 0 is kept while the collective part goes on, then raised on
     every rank; the previous checkpoint then stays valid."""
     import h5py
@@ -151,38 +287,13 @@ def save(outdir: Path, cfg: dict, problem, solver, step: int, time: float, loop_
         except OSError as exc:  # rank 0's write, after the subsolver's gather
             err, f = err or exc, sink()
     scheme = getattr(solver, "scheme", None)
-    blob = pickle.dumps(scheme.state_dict() if scheme is not None else None,
-                        protocol=pickle.HIGHEST_PROTOCOL)
-    sizes = comm.gather(len(blob), root=0)
-    if comm.rank == 0:
-        coupler = group("coupler")
-        for r, size in enumerate(sizes):
-            try:
-                ds = coupler.create_dataset(f"rank{r}", (size,), dtype=np.uint8)
-            except OSError as exc:
-                err, f = err or exc, sink()
-                ds = None
-            if r == 0:
-                try:
-                    if ds is not None:
-                        ds[:] = np.frombuffer(blob, dtype=np.uint8)
-                except OSError as exc:  # the other ranks are sending: keep receiving
-                    err = err or exc
-                continue
-            buf = np.empty(min(_CHUNK, size), dtype=np.uint8)
-            for off in range(0, size, _CHUNK):
-                n = min(_CHUNK, size - off)
-                comm.Recv(buf[:n], source=r, tag=11)
-                if ds is not None:
-                    try:
-                        ds[off:off + n] = buf[:n]
-                    except OSError as exc:
-                        err, ds = err or exc, None
-    else:
-        data = np.frombuffer(blob, dtype=np.uint8)
-        for off in range(0, len(blob), _CHUNK):
-            comm.Send(data[off:off + _CHUNK], dest=0, tag=11)
-    del blob
+    if scheme is not None:
+        # after a failed write rank 0 receives the coupler's rows and drops them
+        coupler = group("coupler") if comm.rank == 0 and err is None else None
+        try:
+            _save_coupler(comm, coupler, scheme.state_dict(), solver.interface_keys())
+        except OSError as exc:   # rank 0's writes; the collective part went on
+            err = err or exc
     if comm.rank == 0:
         try:
             if err is not None:
@@ -288,41 +399,33 @@ def _load_subsolvers(f, problem, where: str):
 
 
 def load(outdir: Path, manifest: dict, problem, solver) -> dict:
-    """Restore subsolvers, coupler and valve from the run's checkpoint;
-    returns the loop state saved with it (step, time, iterations, ...).
-    Collective."""
+    """Restore subsolvers, coupler and valve from the run's checkpoint (written
+    on any number of processes); returns the loop state saved with it (step,
+    time, iterations, ...). Collective."""
     comm = problem.comm
     where = f"{outdir}/{manifest['file']}"
     scheme = getattr(solver, "scheme", None)
-    if scheme is not None and manifest["processes"] != comm.size:
-        raise CheckpointError(f"checkpoint {where} was written on {manifest['processes']} "
-                              f"process(es), this run has {comm.size}: the coupler's state is "
-                              f"split by process, so resume with mpirun -n {manifest['processes']}")
     f = _open(outdir, manifest, comm)
-    state, blobs, err = None, None, None
+    state, err = None, None
     try:
         _load_subsolvers(f, problem, where)
         if comm.rank == 0:
             try:
                 state = json.loads(f.attrs["state"])
-                blobs = [bytes(np.asarray(f[f"coupler/rank{r}"])) for r in range(manifest["processes"])]
-            except (KeyError, ValueError, OSError) as exc:
+            except (KeyError, ValueError) as exc:
                 err = CheckpointError(f"checkpoint {where} is incomplete: {exc}")
+        _bcast_error(comm, err)
+        if scheme is not None:
+            coupler = _load_coupler(comm, f, Path(outdir) / manifest["file"],
+                                    solver.interface_keys(), where)
+            try:
+                scheme.load_state_dict(coupler)
+            except (ValueError, KeyError) as exc:
+                raise CheckpointError(f"checkpoint {where}: coupler state does not fit: {exc}") from exc
     finally:
         if f is not None:
             f.close()
-    _bcast_error(comm, err)
     state = comm.bcast(state, root=0)
-    if scheme is not None:
-        blob = comm.scatter(blobs, root=0)
-        coupler = pickle.loads(blob)
-        if coupler is None:
-            raise CheckpointError(f"checkpoint {where} was written by a monolithic run: it "
-                                  "holds no coupler state")
-        try:
-            scheme.load_state_dict(coupler)
-        except (ValueError, KeyError) as exc:
-            raise CheckpointError(f"checkpoint {where}: coupler state does not fit: {exc}") from exc
     if problem.valve is not None:
         if state.get("valve") is None:
             raise CheckpointError(f"checkpoint {where} holds no absorption-valve state")

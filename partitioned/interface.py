@@ -85,7 +85,14 @@ class Transfer:
                 M.setValue(r, col, 1.0)
         M.assemble()
         self.M = M
-        self.rows = np.sort((dst[:, None] * bs + np.arange(bs)[None, :]).ravel()).astype(np.int32)
+        rows = (dst[:, None] * bs + np.arange(bs)[None, :]).ravel()
+        order = np.argsort(rows, kind="stable")
+        self.rows = rows[order].astype(np.int32)
+        #: per entry of ``rows``: its component and its node's coordinates [m]
+        #: (what identifies the entry on any partition: checkpoints)
+        self.row_components = np.tile(np.arange(bs, dtype=np.int32), len(dst))[order]
+        self.row_coordinates = np.repeat(np.asarray(x_dst, dtype=np.float64).reshape(-1, 3),
+                                         bs, axis=0)[order]
         self.what = what
 
     def apply(self, y_from):

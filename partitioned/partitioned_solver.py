@@ -56,6 +56,23 @@ class PartitionedSolver:
             fields += ["absorption_rate", "absorption_pressure"]
         return {f: self._zero_field(f) for f in fields}
 
+    def interface_keys(self):
+        """(labels, coordinates [m]) of this rank's entries of the scheme's
+        packed interface vector: ``labels[i] = (field number in the layout,
+        component)``; a 0D field's one entry (rank 0) sits at the origin.
+        They identify an entry on any partition (checkpoints)."""
+        layout = self.scheme.layout
+        labels, coords = [], []
+        for i, f in enumerate(layout.fields):
+            link = next((l for l in self.problem.links if l.field == f), None)
+            if link is None:   # absorption_rate / absorption_pressure
+                comp, x = np.zeros(layout.sizes[f], dtype=np.int32), np.zeros((layout.sizes[f], 3))
+            else:
+                comp, x = link.transfer.row_components, link.transfer.row_coordinates
+            labels.append(np.column_stack([np.full(comp.size, i, dtype=np.int32), comp]))
+            coords.append(x)
+        return np.concatenate(labels).astype(np.int32), np.concatenate(coords)
+
     def _solve_function(self, name, reads, writes):
         sub = self.problem.participant_subsolver(name)
         comm = self.problem.comm

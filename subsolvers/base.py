@@ -32,6 +32,7 @@ import dolfinx.fem
 import dolfinx.fem.petsc
 
 from foundation import compat
+from foundation.dof_matching import match_labelled_points
 from foundation import tags as T
 from subsolvers.linear_solver import DirectSolver
 
@@ -250,7 +251,6 @@ class Subsolver:
     def _match_checkpoint(self, group, labels, coords, names):
         """Rank 0: stored values of ``names`` in the order of the gathered
         (labels, coords); raises ValueError (clear message) on any mismatch."""
-        from scipy.spatial import cKDTree
         attrs = group.attrs
         if "subsolver" not in attrs or "label" not in group:
             raise ValueError(f"{self.name}: group {group.name!r} holds no subsolver checkpoint")
@@ -268,38 +268,8 @@ class Subsolver:
         missing = [n for n in names if n not in group["values"]]
         if missing:
             raise ValueError(f"{self.name}: checkpoint lacks the function(s) {missing}")
-        lab_s = np.asarray(group["label"]).reshape(-1, 2)
-        xyz_s = np.asarray(group["coordinates"]).reshape(-1, 3)
-        if lab_s.shape[0] != labels.shape[0]:
-            raise ValueError(f"{self.name}: checkpoint does not match this mesh "
-                             f"({lab_s.shape[0]} stored dofs, {labels.shape[0]} here)")
-        # mesh size: the smallest distance between two dofs of one label here
-        keys_s = [tuple(k) for k in np.unique(lab_s, axis=0)]
-        keys = [tuple(k) for k in np.unique(labels, axis=0)]
-        if keys_s != keys:
-            raise ValueError(f"{self.name}: checkpoint does not match this space (labels "
-                             f"(sub-field, component) {keys_s} stored, {keys} here)")
-        sel_s = [np.flatnonzero((lab_s == k).all(axis=1)) for k in keys]
-        sel = [np.flatnonzero((labels == k).all(axis=1)) for k in keys]
-        trees = [cKDTree(coords[j]) for j in sel]
-        h = np.inf
-        for t, j in zip(trees, sel):
-            if j.size > 1:
-                h = min(h, float(t.query(coords[j], k=2)[0][:, 1].min()))
-        if not np.isfinite(h) or h <= 0.0:
-            h = max(1.0, float(np.abs(coords).max(initial=0.0)))
-        tol = 1e-6 * h
-        order = np.empty(labels.shape[0], dtype=np.int64)
-        for k, js, j in zip(keys, sel_s, sel):
-            if js.size != j.size:
-                raise ValueError(f"{self.name}: checkpoint does not match this mesh (label {k}: "
-                                 f"{js.size} stored dofs, {j.size} here)")
-            dist, idx = cKDTree(xyz_s[js]).query(coords[j])
-            if dist.size and (dist.max() > tol or np.unique(idx).size != idx.size):
-                raise ValueError(f"{self.name}: checkpoint does not match this mesh (label {k}: "
-                                 f"dof distance {dist.max():.3e} m, tolerance {tol:.3e} m = "
-                                 "1e-6 x the smallest dof spacing)")
-            order[j] = js[idx]
+        order = match_labelled_points(group["label"], group["coordinates"], labels, coords,
+                                      f"{self.name}: checkpoint")
         return {n: np.asarray(group["values"][n])[order] for n in names}
 
     def load_checkpoint(self, group):

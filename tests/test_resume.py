@@ -317,53 +317,84 @@ def test_too_little_free_space_is_refused_before_the_time_loop(tmp_path, monkeyp
 
 
 CHECKPOINT_RANKS = """
-import pickle, sys, numpy as np
+import sys, numpy as np
 from pathlib import Path
 from mpi4py import MPI
 import partitioned.checkpoint as ckpt
-ckpt._CHUNK = 1000     # a rank's state spans many messages
+from couplers.state import rows
+ckpt._CHUNK = 1000     # a rank's rows span many messages
 comm = MPI.COMM_WORLD
 out = Path(sys.argv[1])
+N, K = 1300, 7         # interface entries; columns of the store
+R = np.arange(9.0).reshape(3, 3)
 
-def state(rank):       # a Krylov-store-like state, different on every rank
-    return {"rank": rank, "Z": np.arange(3000.0 + 700 * rank).reshape(-1, 2) * (rank + 1)}
+def entries(partition, rank):   # the global entries a rank holds, in its order
+    if partition == "written":
+        return np.arange(0, 600) if rank == 0 else np.arange(600, N)
+    if partition == "other":    # another split, and another order within each rank
+        return np.arange(N - 1, 900, -1) if rank == 0 else np.arange(0, 901)[::-1]
+    return np.random.default_rng(5).permutation(N)   # "serial": all, shuffled
+
+def state(g):                   # a Krylov-store-like state of the entries g
+    V = np.asfortranarray(g[:, None] * 10.0 + np.arange(K))
+    cols = np.concatenate([entries("written", r) for r in range(comm.size)])
+    J = g[:, None] * 1e4 + cols[None, :]         # its columns: the global vector, rank order
+    return {"step": 3, "R": R, "store": [("open", {"V": rows(V)})],
+            "x": rows(g * 1.5), "J": rows(J, columns_too=True)}
 
 class Scheme:
+    def __init__(self, g):
+        self.g = g
     def state_dict(self):
-        return state(comm.rank)
+        return state(self.g)
     def load_state_dict(self, d):
         self.loaded = d
 
+class Solver:
+    def __init__(self, g):
+        self.scheme, self.g = Scheme(g), g
+    def interface_keys(self):   # the label and coordinates of each entry
+        return np.zeros((self.g.size, 2), np.int32), np.column_stack([self.g * 1e-3, self.g * 0.0, self.g * 0.0])
+
 class Problem:
     subsolvers, valve, time = {}, None, 0.0
+
+def check(d, g, cols):
+    V = d["store"][0][1]["V"]
+    assert d["step"] == 3 and np.array_equal(d["R"], R)
+    assert np.array_equal(V, g[:, None] * 10.0 + np.arange(K)) and V.flags.f_contiguous
+    assert np.array_equal(d["x"], g * 1.5)
+    assert np.array_equal(d["J"], g[:, None] * 1e4 + cols[None, :])
+
 Problem.comm = comm
-solver = type("Solver", (), {})()
-solver.scheme = Scheme()
 cfg = {"solver": {"kind": "partitioned"}, "scene": {"name": "ranks"}}
-ckpt.save(out, cfg, Problem(), solver, 3, 0.5, {"iterations": [2, 2, 2]})
+ckpt.save(out, cfg, Problem(), Solver(entries("written", comm.rank)), 3, 0.5, {"iterations": [2, 2, 2]})
 manifest = ckpt.read_manifest(out)
-back = Scheme()
-solver.scheme = back
-loop = ckpt.load(out, manifest, Problem(), solver)
-mine = state(comm.rank)
-assert back.loaded["rank"] == comm.rank and np.array_equal(back.loaded["Z"], mine["Z"]), comm.rank
-assert loop["iterations"] == [2, 2, 2] and manifest["processes"] == comm.size
-if comm.rank == 0:
-    import h5py
-    with h5py.File(out / manifest["file"], "r") as f:
-        for r in range(comm.size):
-            d = pickle.loads(bytes(np.asarray(f[f"coupler/rank{r}"])))
-            assert d["rank"] == r and np.array_equal(d["Z"], state(r)["Z"]), r
+for partition in ("written", "other"):
+    solver = Solver(entries(partition, comm.rank))
+    loop = ckpt.load(out, manifest, Problem(), solver)
+    cols = np.concatenate(comm.allgather(solver.g))  # this run's global vector
+    check(solver.scheme.loaded, solver.g, cols)
+    assert loop["iterations"] == [2, 2, 2]
+comm.Barrier()
+if comm.rank == 0:                 # the 2-process checkpoint on 1 process
+    Problem.comm = MPI.COMM_SELF
+    solver = Solver(entries("serial", 0))
+    ckpt.load(out, manifest, Problem(), solver)
+    check(solver.scheme.loaded, solver.g, solver.g)
 print("ok", comm.rank)
 """
 
 
 @pytest.mark.mpi
-def test_parallel_checkpoint_holds_every_ranks_coupler_state(tmp_path):
-    """mpirun -n 2: checkpoint.save sends each rank's coupler state to rank 0
-    in chunks (forced to 1,000 bytes, so a state spans many messages) and
-    writes it straight to the file; load gives every rank its own state back,
-    exactly (the states differ per rank in size and content)."""
+def test_parallel_checkpoint_gives_every_partition_its_own_coupler_rows(tmp_path):
+    """mpirun -n 2: checkpoint.save sends each rank's interface rows to rank 0
+    in slabs (forced to 1,000 bytes, so a state spans many messages) and
+    writes them straight to the file. Loaded on the same partition, on
+    another split with another order on each rank, and on 1 process, every
+    rank gets exactly the rows of its own entries (found by coordinates);
+    a Jacobian's columns follow the new global order, the Fortran layout and
+    the replicated part come back unchanged."""
     script = tmp_path / "ranks.py"
     script.write_text(CHECKPOINT_RANKS)
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
@@ -373,3 +404,49 @@ def test_parallel_checkpoint_holds_every_ranks_coupler_state(tmp_path):
                           timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert sorted(proc.stdout.split()) == ["0", "1", "ok", "ok"]
+
+
+def _cli(*args, processes=1):
+    """``partitioned run ARGS`` on 1 process or under mpirun; returns the
+    completed process."""
+    cmd = [sys.executable, "-m", "partitioned.cli", "run", *args]
+    if processes > 1:
+        cmd = ["mpirun", "--oversubscribe", "-n", str(processes)] + cmd
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
+               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", PYTHONPATH=str(ROOT))
+    return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.mpi
+def test_parallel_partitioned_run_resumes_on_two_processes_and_on_one(reference, tmp_path):
+    """A partitioned run on 2 processes stopped after 6 steps resumes under
+    mpirun -n 2 (the graph partitioner need not give its ranks the same
+    interface entries again) and on 1 process. Both continuations equal the
+    uninterrupted serial run to 1e-8 of each quantity's largest magnitude:
+    the coupling's relative tolerance, to which any two correct runs agree
+    (measured: 2-process against serial uninterrupted 6e-10, resumed ones
+    <= 1.1e-9). That alone would hold with a coupler restarted from nothing;
+    the step after the resume shows the IQN-ILS columns came back: at most
+    one iteration more than the uninterrupted run (5 here), where a fresh
+    coupler needs 39."""
+    settings = [a for s in BOX_SETTINGS for a in ("--set", s)]
+    run = tmp_path / "run"
+    done = _cli(BOX, *settings, "--set", "time.end_time=0.003", "--set",
+                f"output.directory={str(run)!r}", processes=2)
+    assert done.returncode == 0, done.stderr[-3000:]
+    serial = tmp_path / "serial"
+    shutil.copytree(run, serial)
+    for out, n in ((run, 2), (serial, 1)):
+        done = _cli("--resume", str(out), "--set", f"time.end_time={STEPS * 5e-4!r}",
+                    processes=n)
+        assert done.returncode == 0, (n, done.stderr[-3000:])
+        got, ref = _rows(out / "quantities.csv"), _rows(reference / "quantities.csv")
+        assert [r["step"] for r in got] == [r["step"] for r in ref]
+        for key in (k for k in ref[0] if "." in k):
+            scale = max(abs(float(r[key])) for r in ref)
+            worst = max(abs(float(a[key]) - float(b[key])) for a, b in zip(got, ref))
+            assert worst <= 1e-8 * scale, (n, key, worst / scale)
+        its = [int(r["iterations"]) for r in _rows(out / "coupling_steps.csv")]
+        ref_its = [int(r["iterations"]) for r in _rows(reference / "coupling_steps.csv")]
+        assert its[6] <= ref_its[6] + 1 < 39, (n, its, ref_its)
+        assert [a["from step"] for a in _summary(out)["attempts"]] == [0, 6]

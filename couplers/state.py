@@ -1,0 +1,95 @@
+"""Restart state: which arrays of a ``state_dict`` are split over the ranks.
+
+A scheme's and an acceleration's state is mostly replicated (scalars,
+scales, the small R factor, column order) plus arrays whose rows are this
+rank's entries of the packed interface vector (the secant pairs, Krylov
+stores, interface data). Those are marked by returning them as
+:class:`Rows` (or :class:`RowsAndColumns` when the columns, too, run over
+the global interface, as IQN-IMVJ's Jacobian does), so a checkpoint can
+store them by interface entry rather than by rank, and a run on another
+partition (or another number of processes) can take its own rows back.
+The markers are plain ndarray views: code that loads a state needs no
+change, and an in-memory ``state_dict`` round trip works as before.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+class Rows(np.ndarray):
+    """An array whose axis 0 runs over this rank's packed interface entries."""
+
+
+class RowsAndColumns(Rows):
+    """An (entries here, entries of all ranks) array: its columns are the
+    global interface vector, in rank order."""
+
+
+def rows(a, columns_too: bool = False):
+    """``a`` (or None) marked as split over the ranks by its rows."""
+    if a is None:
+        return None
+    return np.asarray(a).view(RowsAndColumns if columns_too else Rows)
+
+
+class RowsRef:
+    """Placeholder for the ``index``-th split array of a state."""
+
+    def __init__(self, index: int, columns_too: bool):
+        self.index = index
+        self.columns_too = columns_too
+
+    def __eq__(self, other):
+        return (isinstance(other, RowsRef) and (self.index, self.columns_too)
+                == (other.index, other.columns_too))
+
+
+def split_rows(state):
+    """``state`` -> (skeleton, arrays): every :class:`Rows` in the nested
+    dicts, lists and tuples replaced by a :class:`RowsRef` into ``arrays``
+    (plain ndarrays). The skeleton is what every rank holds alike."""
+    arrays = []
+
+    def walk(x):
+        if isinstance(x, Rows):
+            arrays.append(np.asarray(x).view(np.ndarray))
+            return RowsRef(len(arrays) - 1, isinstance(x, RowsAndColumns))
+        if isinstance(x, dict):
+            return {k: walk(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return type(x)(walk(v) for v in x)
+        return x
+
+    return walk(state), arrays
+
+
+def join_rows(skeleton, arrays):
+    """The inverse of :func:`split_rows`."""
+    def walk(x):
+        if isinstance(x, RowsRef):
+            return arrays[x.index]
+        if isinstance(x, dict):
+            return {k: walk(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return type(x)(walk(v) for v in x)
+        return x
+
+    return walk(skeleton)
+
+
+def split_refs(skeleton) -> list:
+    """The :class:`RowsRef` of a skeleton, by index."""
+    found = {}
+
+    def walk(x):
+        if isinstance(x, RowsRef):
+            found[x.index] = x
+        elif isinstance(x, dict):
+            for v in x.values():
+                walk(v)
+        elif isinstance(x, (list, tuple)):
+            for v in x:
+                walk(v)
+
+    walk(skeleton)
+    return [found[i] for i in sorted(found)]
