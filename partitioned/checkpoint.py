@@ -119,20 +119,26 @@ def _bcast_error(comm, err):
 _CHUNK = 1 << 28
 
 
-def _save_coupler(comm, group, state: dict, keys):
-    """Write a scheme's ``state_dict()`` into ``group`` (rank 0; ignored
-    elsewhere). Collective. What every rank holds alike is pickled once
-    (``state``); each rank's interface rows (the arrays marked
-    :func:`couplers.state.rows`) go to ``rank<r>/rows<i>``, beside the
-    entries' ``label`` and ``coordinates`` (``keys``), sent to rank 0 in slabs
-    of at most ``_CHUNK`` bytes and written as they arrive. An OSError of
-    rank 0 is raised after the collective part."""
+def _split_coupler_state(comm, state: dict):
+    """A scheme's ``state_dict()`` -> (pickle of what every rank holds alike,
+    this rank's interface-row arrays). Collective; RuntimeError on every rank
+    if the rest is not alike (an array over the entries left unmarked)."""
     skeleton, arrays = split_rows(state)
     blob = pickle.dumps(skeleton, protocol=pickle.HIGHEST_PROTOCOL)
     if len(set(comm.allgather(hashlib.sha256(blob).digest()))) > 1:
         raise RuntimeError("the coupler's state differs between the ranks outside its interface "
-                           "rows: an acceleration returns a split array not marked as "
-                           "couplers.state.rows")
+                           "rows: an acceleration returns an array over the interface entries "
+                           "not marked as couplers.state.rows")
+    return blob, arrays
+
+
+def _save_coupler(comm, group, blob: bytes, arrays: list, keys):
+    """Write a scheme's state (:func:`_split_coupler_state`) into ``group``
+    (rank 0; ignored elsewhere). Collective. ``blob`` once, as ``state``;
+    each rank's interface rows go to ``rank<r>/rows<i>``, beside the
+    entries' ``label`` and ``coordinates`` (``keys``), sent to rank 0 in slabs
+    of at most ``_CHUNK`` bytes and written as they arrive. An OSError of
+    rank 0 is raised after the collective part."""
     labels, coords = keys
     mine = {"label": np.asarray(labels, dtype=np.int32), "coordinates": np.asarray(coords)}
     mine.update({f"rows{i}": a for i, a in enumerate(arrays)})
@@ -206,8 +212,9 @@ def _load_coupler(comm, f, path: Path, keys, where: str) -> dict:
                 np.concatenate([np.asarray(g[f"rank{s}/coordinates"]) for s in stored]),
                 np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
                 "the coupler state")
-            arrays = [(ref, g[f"rank0/rows{ref.index}"].shape[1:],
-                       bool(g[f"rank0/rows{ref.index}"].attrs["fortran"]))
+            big = int(np.argmax(counts))   # an empty rank's arrays are C and F contiguous
+            arrays = [(ref, g[f"rank{big}/rows{ref.index}"].shape[1:],
+                       bool(g[f"rank{big}/rows{ref.index}"].attrs["fortran"]))
                       for ref in split_refs(skeleton)]
             plan = (skeleton, np.cumsum([0] + counts), arrays, order)
             bounds = np.cumsum([0] + [len(p[0]) for p in parts])
@@ -225,23 +232,20 @@ def _load_coupler(comm, f, path: Path, keys, where: str) -> dict:
     h = f if comm.rank == 0 else h5py.File(path, "r")
     try:
         for ref, trailing, fortran in arrays:
-            out = np.empty((src.size,) + tuple(trailing))
+            out = np.empty((src.size,) + tuple(trailing), order="F" if fortran else "C")
             row_bytes = out.itemsize * int(np.prod(trailing, dtype=np.int64))
             per = max(1, _CHUNK // max(1, row_bytes))
             for s in np.unique(owner):
                 sel = np.flatnonzero(owner == s)
                 j = src[sel] - offsets[s]
                 ds = h[f"coupler/rank{s}/rows{ref.index}"]
-                if np.array_equal(j, np.arange(j[0], j[0] + j.size)):   # the same partition
-                    out[sel] = ds[j[0]:j[0] + j.size]
-                    continue
                 for a in range(int(j.min()), int(j.max()) + 1, per):
                     hit = (j >= a) & (j < a + per)
                     if hit.any():
                         out[sel[hit]] = ds[a:min(a + per, ds.shape[0])][j[hit] - a]
             if ref.columns_too:        # columns: the stored global order -> this run's
-                out = out[:, order]
-            mine[ref.index] = np.asfortranarray(out) if fortran else out
+                out = np.asarray(out[:, order], order="F" if fortran else "C")
+            mine[ref.index] = out
     finally:
         if h is not f:
             h.close()
@@ -262,6 +266,9 @@ def save(outdir: Path, cfg: dict, problem, solver, step: int, time: float, loop_
     path = outdir / "checkpoints" / f"step_{step:06d}.h5"
     tmp = path.with_name(path.name + ".tmp")
     f, real, err = None, None, None
+    scheme = getattr(solver, "scheme", None)
+    if scheme is not None:   # checked before anything is written
+        blob, arrays = _split_coupler_state(comm, scheme.state_dict())
 
     def sink():  # rank 0 after a failed write: takes the data so the collectives go on
         return h5py.File(io.BytesIO(), "w")
@@ -286,12 +293,11 @@ def save(outdir: Path, cfg: dict, problem, solver, step: int, time: float, loop_
             sub.save_checkpoint(g)
         except OSError as exc:  # rank 0's write, after the subsolver's gather
             err, f = err or exc, sink()
-    scheme = getattr(solver, "scheme", None)
     if scheme is not None:
         # after a failed write rank 0 receives the coupler's rows and drops them
         coupler = group("coupler") if comm.rank == 0 and err is None else None
         try:
-            _save_coupler(comm, coupler, scheme.state_dict(), solver.interface_keys())
+            _save_coupler(comm, coupler, blob, arrays, solver.interface_keys())
         except OSError as exc:   # rank 0's writes; the collective part went on
             err = err or exc
     if comm.rank == 0:

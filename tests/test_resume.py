@@ -376,6 +376,17 @@ for partition in ("written", "other"):
     cols = np.concatenate(comm.allgather(solver.g))  # this run's global vector
     check(solver.scheme.loaded, solver.g, cols)
     assert loop["iterations"] == [2, 2, 2]
+class Unmarked(Scheme):          # an array over the entries, not marked as rows
+    def state_dict(self):
+        return {"x": self.g * 1.5}
+bad = Solver(entries("written", comm.rank))
+bad.scheme = Unmarked(bad.g)
+try:
+    ckpt.save(out / "bad", cfg, Problem(), bad, 3, 0.5, {})
+    raise SystemExit("an unmarked array over the entries was saved")
+except RuntimeError as exc:
+    assert "not marked as couplers.state.rows" in str(exc)
+assert not (out / "bad").exists()   # refused before anything was written
 comm.Barrier()
 if comm.rank == 0:                 # the 2-process checkpoint on 1 process
     Problem.comm = MPI.COMM_SELF
@@ -394,7 +405,9 @@ def test_parallel_checkpoint_gives_every_partition_its_own_coupler_rows(tmp_path
     another split with another order on each rank, and on 1 process, every
     rank gets exactly the rows of its own entries (found by coordinates);
     a Jacobian's columns follow the new global order, the Fortran layout and
-    the replicated part come back unchanged."""
+    the replicated part come back unchanged. A state with an array over the
+    entries that is not marked is refused on every rank before anything is
+    written."""
     script = tmp_path / "ranks.py"
     script.write_text(CHECKPOINT_RANKS)
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
