@@ -39,10 +39,6 @@ class RowsRef:
         self.index = index
         self.columns_too = columns_too
 
-    def __eq__(self, other):
-        return (isinstance(other, RowsRef) and (self.index, self.columns_too)
-                == (other.index, other.columns_too))
-
 
 def split_rows(state):
     """``state`` -> (skeleton, arrays): every :class:`Rows` in the nested
