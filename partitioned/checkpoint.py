@@ -144,18 +144,18 @@ def _save_coupler(comm, group, blob: bytes, arrays: list, keys):
     mine.update({f"rows{i}": a for i, a in enumerate(arrays)})
     err = None
 
-    def write(action, *args, **kw):   # rank 0: after a failed write, receive and drop
+    def write(action):   # rank 0: after a failed write (or none possible), receive and drop
         nonlocal err
         if err is None and group is not None:
             try:
-                return action(*args, **kw)
+                return action()
             except OSError as exc:
                 err = exc
         return None
 
     if comm.rank == 0:
-        write(group.create_dataset, "state", data=np.frombuffer(blob, dtype=np.uint8))
-        write(group.attrs.__setitem__, "ranks", comm.size)
+        write(lambda: group.create_dataset("state", data=np.frombuffer(blob, dtype=np.uint8)))
+        write(lambda: group.attrs.__setitem__("ranks", comm.size))
     for r in range(comm.size):
         if comm.rank not in (0, r):
             continue
@@ -169,9 +169,9 @@ def _save_coupler(comm, group, blob: bytes, arrays: list, keys):
         for name, (shape, dtype, fortran) in meta.items():
             ds = None
             if comm.rank == 0:
-                ds = write(group.create_dataset, f"rank{r}/{name}", shape, dtype=dtype)
+                ds = write(lambda: group.create_dataset(f"rank{r}/{name}", shape, dtype=dtype))
                 if ds is not None:
-                    write(ds.attrs.__setitem__, "fortran", bool(fortran))
+                    write(lambda: ds.attrs.__setitem__("fortran", bool(fortran)))
             row_bytes = np.dtype(dtype).itemsize * int(np.prod(shape[1:], dtype=np.int64))
             per = max(1, _CHUNK // max(1, row_bytes))
             for i0 in range(0, shape[0] if row_bytes else 0, per):
@@ -184,7 +184,7 @@ def _save_coupler(comm, group, blob: bytes, arrays: list, keys):
                     slab = np.empty((i1 - i0,) + tuple(shape[1:]), dtype=dtype)
                     comm.Recv(slab, source=r, tag=11)
                 if comm.rank == 0 and ds is not None:
-                    write(ds.__setitem__, slice(i0, i1), slab)
+                    write(lambda: ds.__setitem__(slice(i0, i1), slab))
     if err is not None:
         raise err
 

@@ -463,3 +463,32 @@ def test_parallel_partitioned_run_resumes_on_two_processes_and_on_one(reference,
         ref_its = [int(r["iterations"]) for r in _rows(reference / "coupling_steps.csv")]
         assert its[6] <= ref_its[6] + 1 < 39, (n, its, ref_its)
         assert [a["from step"] for a in _summary(out)["attempts"]] == [0, 6]
+
+
+def test_unwritable_checkpoint_is_an_oserror_with_coupler_state(tmp_path):
+    """A partitioned checkpoint that cannot be created (here: ``checkpoints``
+    is a file) raises the OSError itself, as for a monolithic run: rank 0
+    still takes the coupler's rows and drops them (it must, under mpirun,
+    for the other ranks to finish sending)."""
+    import numpy as np
+    from mpi4py import MPI
+    from couplers.state import rows
+    from partitioned import checkpoint as ckpt
+
+    class Scheme:
+        def state_dict(self):
+            return {"x": rows(np.arange(5.0))}
+
+    class Solver:
+        scheme = Scheme()
+
+        def interface_keys(self):
+            return np.zeros((5, 2), np.int32), np.arange(15.0).reshape(5, 3)
+
+    class Problem:
+        subsolvers, valve, time, comm = {}, None, 0.0, MPI.COMM_SELF
+
+    (tmp_path / "checkpoints").write_text("not a directory")
+    with pytest.raises(NotADirectoryError):
+        ckpt.save(tmp_path, {"solver": {"kind": "partitioned"}}, Problem(), Solver(), 1, 0.1, {})
+    assert not (tmp_path / MANIFEST).exists()
