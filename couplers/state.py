@@ -40,52 +40,38 @@ class RowsRef:
         self.columns_too = columns_too
 
 
+def _walk(x, leaf):
+    """``x`` with every leaf of its nested dicts, lists and tuples replaced
+    by ``leaf(that leaf)``."""
+    if isinstance(x, dict):
+        return {k: _walk(v, leaf) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(_walk(v, leaf) for v in x)
+    return leaf(x)
+
+
 def split_rows(state):
     """``state`` -> (skeleton, arrays): every :class:`Rows` in the nested
     dicts, lists and tuples replaced by a :class:`RowsRef` into ``arrays``
     (plain ndarrays). The skeleton is what every rank holds alike."""
     arrays = []
 
-    def walk(x):
-        if isinstance(x, Rows):
-            arrays.append(np.asarray(x).view(np.ndarray))
-            return RowsRef(len(arrays) - 1, isinstance(x, RowsAndColumns))
-        if isinstance(x, dict):
-            return {k: walk(v) for k, v in x.items()}
-        if isinstance(x, (list, tuple)):
-            return type(x)(walk(v) for v in x)
-        return x
+    def take(x):
+        if not isinstance(x, Rows):
+            return x
+        arrays.append(np.asarray(x).view(np.ndarray))
+        return RowsRef(len(arrays) - 1, isinstance(x, RowsAndColumns))
 
-    return walk(state), arrays
+    return _walk(state, take), arrays
 
 
 def join_rows(skeleton, arrays):
     """The inverse of :func:`split_rows`."""
-    def walk(x):
-        if isinstance(x, RowsRef):
-            return arrays[x.index]
-        if isinstance(x, dict):
-            return {k: walk(v) for k, v in x.items()}
-        if isinstance(x, (list, tuple)):
-            return type(x)(walk(v) for v in x)
-        return x
-
-    return walk(skeleton)
+    return _walk(skeleton, lambda x: arrays[x.index] if isinstance(x, RowsRef) else x)
 
 
 def split_refs(skeleton) -> list:
     """The :class:`RowsRef` of a skeleton, by index."""
-    found = {}
-
-    def walk(x):
-        if isinstance(x, RowsRef):
-            found[x.index] = x
-        elif isinstance(x, dict):
-            for v in x.values():
-                walk(v)
-        elif isinstance(x, (list, tuple)):
-            for v in x:
-                walk(v)
-
-    walk(skeleton)
-    return [found[i] for i in sorted(found)]
+    found = []
+    _walk(skeleton, lambda x: found.append(x) if isinstance(x, RowsRef) else None)
+    return sorted(found, key=lambda r: r.index)
