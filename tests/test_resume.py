@@ -316,6 +316,12 @@ def test_too_little_free_space_is_refused_before_the_time_loop(tmp_path, monkeyp
     assert not (tmp_path / "quantities.csv").exists()
 
 
+def _mpi_env():
+    """The environment of a subprocess under mpirun (as root in CI; one BLAS thread per rank)."""
+    return dict(os.environ, OPENBLAS_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
+                OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", PYTHONPATH=str(ROOT))
+
+
 CHECKPOINT_RANKS = """
 import sys, numpy as np
 from pathlib import Path
@@ -410,10 +416,8 @@ def test_parallel_checkpoint_gives_every_partition_its_own_coupler_rows(tmp_path
     written."""
     script = tmp_path / "ranks.py"
     script.write_text(CHECKPOINT_RANKS)
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
-               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", PYTHONPATH=str(ROOT))
     proc = subprocess.run(["mpirun", "--oversubscribe", "-n", "2", sys.executable, str(script),
-                           str(tmp_path / "out")], env=env, capture_output=True, text=True,
+                           str(tmp_path / "out")], env=_mpi_env(), capture_output=True, text=True,
                           timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert sorted(proc.stdout.split()) == ["0", "1", "ok", "ok"]
@@ -425,9 +429,7 @@ def _cli(*args, processes=1):
     cmd = [sys.executable, "-m", "partitioned.cli", "run", *args]
     if processes > 1:
         cmd = ["mpirun", "--oversubscribe", "-n", str(processes)] + cmd
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
-               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", PYTHONPATH=str(ROOT))
-    return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    return subprocess.run(cmd, cwd=ROOT, env=_mpi_env(), capture_output=True, text=True, timeout=300)
 
 
 @pytest.mark.mpi
