@@ -258,6 +258,26 @@ def cmd_stability(args) -> int:
     return 0
 
 
+def cmd_convergence(args) -> int:
+    from mpi4py import MPI
+    from partitioned.experiments import protocol_convergence as pc
+    if MPI.COMM_WORLD.size > 1:
+        raise ConfigError("convergence launches its runs itself: start it on one process "
+                          "(--processes N runs each protocol run on N)")
+    outdir, runs = pc.plan(args.config, args.control, args.injections or (), args.overrides,
+                           args.output, args.end_time, args.only)
+    for r in runs:   # a directory of another run is refused before anything runs
+        pc.state(r)
+    if args.report_only:
+        pc.write(outdir, runs)
+        failed = 0
+    else:
+        failed = pc.run_all(outdir, runs, args.processes)
+    print(f"written: {outdir}/report.md, summary.json, convergence.csv, convergence.png"
+          + (f"; {failed} run(s) failed" if failed else ""))
+    return 5 if failed else 0
+
+
 def cmd_verify(args) -> int:
     from partitioned.experiments import verify
     verify.run(Path(args.output), args.levels, args.physics or verify.PHYSICS, args.modes or verify.MODES)
@@ -271,7 +291,8 @@ def _numbers(values) -> str:
 
 def main(argv=None) -> int:
     import inspect
-    from partitioned.experiments import stability, strategies, study, sweeps, verify   # their defaults, for the help
+    from partitioned.experiments import (protocol_convergence, stability, strategies, study,  # their
+                                        sweeps, verify)   # defaults, for the help
     every = strategies.strategies()
     left_out = [st for st in every if strategies.not_by_default(st)]
     parser = _Parser(prog="partitioned", description=__doc__, epilog=_exit_code_text(),
@@ -376,6 +397,27 @@ def main(argv=None) -> int:
                    help="cases whose parameter label contains one of these (e.g. nu c dt)")
     p.add_argument("--output", help="directory (default: <output.directory>/stability)")
     p.set_defaults(func=cmd_stability)
+    p = sub.add_parser("convergence", help="the seed's protocol refined in space and in time "
+                       "apart: each number's observed order, Richardson estimate and uncertainty "
+                       "at the scene's mesh and dt (resumable; docs/model.md 6.4)")
+    p.add_argument("config", help="the physiological protocol's configuration (TOML)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one configuration value of every run (repeatable)")
+    p.add_argument("--control", metavar="CONFIG", help="the control run's configuration "
+                   "(an injection of 0 mL); needed with --injections")
+    p.add_argument("--injections", nargs="*", metavar="CONFIG",
+                   help="injection configurations; their ICP rise vs the control is refined too")
+    p.add_argument("--end-time", type=_positive_number, default=None, metavar="SECONDS",
+                   help="end of the control and injection runs (default: one cycle after the "
+                   "last injection's end, where the rise is read)")
+    p.add_argument("--only", choices=tuple(protocol_convergence.DIRECTIONS), help="refine only the mesh "
+                   "(space) or only dt (time)")
+    p.add_argument("--processes", type=_at_least(1), default=1,
+                   help="processes of each run (mpirun -n N; default %(default)s)")
+    p.add_argument("--report-only", action="store_true",
+                   help="write the tables again from the runs in --output")
+    p.add_argument("--output", help="directory (default: <output.directory>/convergence of CONFIG)")
+    p.set_defaults(func=cmd_convergence)
     p = sub.add_parser("verify", help="convergence studies of every subsolver: tables and plots")
     p.add_argument("--output", default="results/verify", help="directory (default %(default)s)")
     p.add_argument("--levels", type=_at_least(1),

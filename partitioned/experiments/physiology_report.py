@@ -266,5 +266,7 @@ def write_report(outdir: Path, cfg: dict, info: dict, results: dict | None, data
                  f"valve threshold p_th = {info['valve threshold p_th [Pa]']:.2f} Pa.")
         L.append("")
         L += report_injection(results, _sibling_injections(outdir))
-    L += ["", "Figures: " + ", ".join(figures), EXPLANATIONS]
+    L += ["", "How converged these numbers are at this mesh and dt: `partitioned convergence` "
+          "refines the protocol in space and in time apart (docs/model.md §6.4).",
+          "", "Figures: " + ", ".join(figures), EXPLANATIONS]
     (outdir / "report.md").write_text("\n".join(L) + "\n")
