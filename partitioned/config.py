@@ -23,6 +23,8 @@ from couplers.keys import open_unit as _open_unit
 from couplers.keys import positive as _positive
 from couplers.registry import ACCELERATIONS, is_import_path
 from foundation import ligaments as _ligaments
+from foundation.generator_tables import GENERATORS, MODES
+from foundation.generator_tables import TABLE as GENERATOR_TABLE
 from foundation.ligaments import TABLE as LIGAMENT_TABLE
 from foundation.parameters import TABLE as PARAMETER_TABLE
 
@@ -37,8 +39,6 @@ class ConfigError(ValueError):
 # with them too.
 AUTO_BOOL = (bool, str)  # true / false / "auto"
 
-GENERATORS = ("cns", "spinal_canal", "box", "channel")
-MODES = ("axisymmetric", "3d", "planar")
 QUANTITIES = ("icp", "foramen_magnum_flow", "level_flows", "level_pressures",
               "absorption", "injection", "dura_displacement", "cord_displacement",
               "volumes")  # groups of partitioned.outputs.QUANTITY_GROUPS
@@ -91,8 +91,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "refinement": Key((int,), 0, "refinement level (each halves the mesh size)",
                           check=lambda v: None if -2 <= v <= 6 else "must lie in [-2, 6]"),
         "mesh_size": Key(NUMBER, 1.0, "factor on the generator's mesh size", check=_positive),
-        "dimensions": Key((dict,), {}, "overrides of the generator's dimensions", unit="m"),
-        "options": Key((dict,), {}, "generator options (e.g. ends = 'open')"),
+        "dimensions": Key((dict,), {}, "the generator's dimensions (GENERATOR_SCHEMA: every "
+                          "one filled in)"),
+        "options": Key((dict,), {}, "the generator's options, e.g. ends = 'open' "
+                       "(GENERATOR_SCHEMA: every one filled in)"),
     },
     "physics": {
         "fluid": Key((bool,), True, "CSF subsolver (unsteady Stokes-Brinkman)"),
@@ -222,6 +224,16 @@ SCHEMA: dict[str, dict[str, Key]] = {
                         "on any interface map (partitioned.experiments.compare.default_variants)"),
     },
 }
+
+#: generator -> {"dimensions": keys, "options": keys} of [geometry.dimensions] and
+#: [geometry.options], from the generators' table (foundation/generator_tables.py)
+GENERATOR_SCHEMA: dict[str, dict[str, dict[str, Key]]] = {
+    generator: {
+        "dimensions": {name: Key(NUMBER, default, doc, unit=unit, check=_non_negative)
+                       for name, (default, unit, doc) in table["dimensions"].items()},
+        "options": {name: Key((str,), default, doc, choices=choices)
+                    for name, (choices, default, doc) in table["options"].items()},
+    } for generator, table in GENERATOR_TABLE.items()}
 
 #: built-in acceleration type -> its keys (besides ``type``), declared on the
 #: classes (couplers/acceleration.py, couplers/newton.py) and found through
@@ -522,24 +534,25 @@ def _check_transmission(tr: dict) -> dict:
 
 
 def _check_geometry(cfg):
-    from partitioned.geometry import default_dimensions
-    from partitioned.geometry.generators import resolve
+    """The generator's mode, and its dimensions and options against its keys
+    (GENERATOR_SCHEMA), every default filled in; no meshing code is loaded."""
     geo = cfg["geometry"]
-    for name, value in geo["dimensions"].items():
-        if isinstance(value, bool) or not isinstance(value, NUMBER):
-            raise ConfigError(f"geometry.dimensions.{name} must be a number [m], got {value!r}")
-        if value < 0:
-            raise ConfigError(f"geometry.dimensions.{name} = {value!r} m must be >= 0")
-    valid = default_dimensions(geo["generator"])
-    for name in geo["dimensions"]:
-        if name not in valid:
-            raise ConfigError(f"unknown key geometry.dimensions.{name} for generator "
-                              f"{geo['generator']!r}" + _nearest(name, valid))
-    try:  # the generator's own checks of mode and options, without meshing; the
-        # options then hold the generator's defaults too
-        _, geo["options"] = resolve(geo["generator"], geo["mode"], geo["dimensions"], geo["options"])
-    except ValueError as exc:
-        raise ConfigError(f"[geometry] {exc}") from exc
+    gen, mode = geo["generator"], geo["mode"]
+    modes = GENERATOR_TABLE[gen]["modes"]
+    if mode not in modes:
+        raise ConfigError(f"geometry.mode = {mode!r}: generator {gen!r} has no mode {mode!r}; "
+                          f"its modes: {', '.join(modes)}")
+    for part, keys in GENERATOR_SCHEMA[gen].items():
+        where = f"geometry.{part}"
+        given = geo[part]
+        for name in given:
+            if name not in keys:
+                others = [g for g in GENERATORS if name in GENERATOR_SCHEMA[g][part]]
+                kind = {"dimensions": "a dimension", "options": "an option"}[part]
+                elsewhere = f" ({kind} of {', '.join(map(repr, others))})" if others else ""
+                raise ConfigError(f"unknown key {where}.{name} for generator {gen!r}{elsewhere}"
+                                  + _nearest(name, keys))
+        geo[part] = _fill_section(where, keys, given)
 
 
 def _check_time(cfg):
@@ -616,13 +629,13 @@ def available_regions(cfg) -> set[str]:
     opts = geo["options"]
     if geo["generator"] == "box":
         dims = geo["dimensions"]
-        if dims.get("fluid_height", 1.0) == 0:
+        if dims["fluid_height"] == 0:
             regions -= {"fluid", "spinal_sas"}
-        if dims.get("porous_height", 1.0) == 0:
+        if dims["porous_height"] == 0:
             regions.discard("porous")
-        if opts.get("fluid_region") == "cranial_sas":
+        if opts["fluid_region"] == "cranial_sas":
             regions = (regions - {"spinal_sas"}) | {"cranial_sas", "rigid_wall"}
-        if opts.get("porous_region") == "parenchyma":
+        if opts["porous_region"] == "parenchyma":
             regions.add("parenchyma")
     return regions
 
@@ -663,8 +676,7 @@ def _resolve_physics(cfg):
                     "injection": "the injection site must lie in the spinal SAS"}.get(term, term)
             raise ConfigError(f"physics.{term} = true is inconsistent: {what}, but {why}")
     if phys["injection"] and gen == "cns":
-        from partitioned.geometry import default_dimensions
-        dims = {**default_dimensions("cns"), **cfg["geometry"]["dimensions"]}
+        dims = cfg["geometry"]["dimensions"]
         depth, height, length = dims["injection_depth"], dims["injection_height"], dims["dura_length"]
         if not (height / 2 < depth < length - height / 2):
             raise ConfigError(f"geometry.dimensions.injection_depth = {depth} m puts the injection "

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from foundation import generator_tables
 from foundation import parameters as P
 from partitioned.config import end_time
 
@@ -80,7 +81,9 @@ class Scene:
         """Human-readable summary for ``partitioned check``."""
         cfg = self.cfg
         geo, t, sol = cfg["geometry"], cfg["time"], cfg["solver"]
-        dims = ", ".join(f"{k}={v:g} m" for k, v in geo["dimensions"].items()) or "defaults"
+        table = generator_tables.TABLE[geo["generator"]]["dimensions"]
+        dims = ", ".join(f"{k}={v:g} {table[k][1]}" for k, v in geo["dimensions"].items()
+                         if v != table[k][0]) or "defaults"
         lines = [f"scene {cfg['scene']['name']!r} ({cfg.get('_source', '')})",
                  f"  geometry : {geo['generator']} ({geo['mode']}), refinement {geo['refinement']}, "
                  f"mesh size x{geo['mesh_size']:g}; dimensions: {dims}",

@@ -118,9 +118,8 @@ def alpha_slip_default(params) -> float:
 
 def dura_radius(cfg) -> float:
     """R [m]: the generator's dural-sac radius."""
-    from partitioned.geometry import default_dimensions
     geo = cfg["geometry"]
-    dims = {**default_dimensions(geo["generator"]), **geo["dimensions"]}
+    dims = geo["dimensions"]
     if "dura_radius" not in dims:
         raise ValueError(f"generator {geo['generator']!r} has no dura_radius: give "
                          "solver.transmission.alpha_dura as a number")

@@ -49,6 +49,17 @@ def test_auto_terms_resolve_and_are_reported_left_out():
     assert "trabecular_resistance (no cranial_sas region)" in text
 
 
+def test_check_names_only_the_dimensions_that_differ_from_the_defaults():
+    """A loaded config holds every dimension; ``partitioned check`` names the
+    ones the scene changes (a value equal to the default is no change)."""
+    def line(dims):
+        cfg = load_config(raw={"geometry": {"generator": "spinal_canal", "dimensions": dims}})
+        return next(l for l in Scene.from_config(cfg).describe().splitlines() if "geometry :" in l)
+    assert line({}).endswith("dimensions: defaults")
+    assert line({"length": 0.1}).endswith("dimensions: defaults")
+    assert line({"length": 0.1, "cord_gap": 0.02}).endswith("dimensions: cord_gap=0.02 m")
+
+
 BAD = [  # (raw config, --set overrides, words the message must contain)
     ({"physic": {}}, [], "unknown section [physic]; did you mean 'physics'"),
     ({"time": {"dtt": 0.01}}, [], "unknown key time.dtt; did you mean 'dt'"),
@@ -83,7 +94,8 @@ BAD = [  # (raw config, --set overrides, words the message must contain)
     ({"physics": {"blood_inflow": "yes"}}, [], "must be true, false or \"auto\""),
     ({}, ["time.dt"], "expected section.key=value"),
     ({"geometry": {"dimensions": {"dura_radus": 0.008}}}, [], "geometry.dimensions.dura_radus for generator 'cns'; did you mean 'dura_radius'"),
-    ({"geometry": {"generator": "spinal_canal", "options": {"ends": "half"}}}, [], "option 'ends' = 'half' invalid"),
+    ({"geometry": {"generator": "spinal_canal", "options": {"ends": "half"}}}, [],
+     "geometry.options.ends = 'half' is not one of 'closed', 'open', 'cranial_open'"),
     ({"geometry": {"mode": "planar"}}, [], "generator 'cns' has no mode 'planar'"),
     ({"physics": {"injection": True, "absorption_valve": True}}, [],
      "absorption_threshold = nan is measured as the maximum CSF pressure over the last physiological cycle"),
@@ -97,6 +109,76 @@ def test_bad_config_is_refused_with_a_message_naming_it(raw, overrides, message)
     with pytest.raises(ConfigError) as err:
         load_config(raw=raw, overrides=overrides)
     assert message in str(err.value)
+
+
+def test_generator_defaults_are_in_the_schema_and_what_the_generators_mesh_with():
+    """foundation/generator_tables.py -> config.GENERATOR_SCHEMA -> a loaded
+    config's [geometry.dimensions] and [geometry.options] (every one filled in)
+    -> the generators' own defaults (partitioned/geometry/generators.py)."""
+    from foundation import generator_tables as T
+    from partitioned import config as C
+    from partitioned.geometry import generators as G
+    assert C.GENERATORS == T.GENERATORS == tuple(G.MODES) == C.SCHEMA["geometry"]["generator"].choices
+    assert set(C.MODES) == {m for modes in G.MODES.values() for m in modes}
+    for gen, table in T.TABLE.items():
+        keys = C.GENERATOR_SCHEMA[gen]
+        dims = {name: key.default for name, key in keys["dimensions"].items()}
+        opts = {name: key.default for name, key in keys["options"].items()}
+        assert dims == T.dimensions(gen) == G.default_dimensions(gen)
+        assert opts == T.options(gen) == G.OPTION_DEFAULTS[gen]
+        assert {name: key.choices for name, key in keys["options"].items()} == G.OPTIONS[gen]
+        for name, key in keys["dimensions"].items():
+            assert key.doc and key.unit == ("deg" if name == "absorption_angle" else "m")
+        geo = load_config(raw={"geometry": {"generator": gen, "mode": table["modes"][0]},
+                               "physics": {"poroelastic": gen != "channel",
+                                           "dura": gen in ("cns", "spinal_canal")},
+                               "solver": {"kind": "monolithic"}})["geometry"]
+        assert geo["dimensions"] == G.resolve(gen, geo["mode"], {}, {})[0] == dims
+        assert geo["options"] == opts
+
+
+@pytest.mark.parametrize("raw,message", [
+    ({"dimensions": {"dura_radus": 0.008}},
+     "unknown key geometry.dimensions.dura_radus for generator 'cns'; did you mean 'dura_radius'?"),
+    ({"dimensions": {"cord_gap": 0.01}},
+     "unknown key geometry.dimensions.cord_gap for generator 'cns' (a dimension of 'spinal_canal')"),
+    ({"dimensions": {"dura_radius": True}}, "geometry.dimensions.dura_radius must be a number, "
+     "not a boolean"),
+    ({"dimensions": {"dura_radius": "8 mm"}}, "geometry.dimensions.dura_radius must be a number, "
+     "got str '8 mm'"),
+    ({"dimensions": {"dura_radius": -0.008}}, "geometry.dimensions.dura_radius = -0.008 m must be >= 0"),
+    ({"dimensions": {"absorption_angle": -1}}, "geometry.dimensions.absorption_angle = -1.0 deg "
+     "must be >= 0"),
+    ({"options": {"cisterns": "all"}}, "geometry.options.cisterns = 'all' is not one of 'basal', 'none'"),
+    ({"options": {"ends": "open"}}, "unknown key geometry.options.ends for generator 'cns' "
+     "(an option of 'spinal_canal')"),
+    ({"generator": "box"}, "geometry.mode = 'axisymmetric': generator 'box' has no mode "
+     "'axisymmetric'; its modes: planar, 3d"),
+])
+def test_geometry_errors_are_one_line_and_load_no_meshing_code(raw, message):
+    """[geometry.dimensions] and [geometry.options] are checked against the
+    generator's keys like every other section, in a fresh interpreter that
+    then has not imported the meshing code (partitioned.geometry: gmsh,
+    DOLFINx), for a good config as for a bad one."""
+    import json
+    import subprocess
+    import sys
+    code = ("import json, sys\n"
+            "from partitioned.config import ConfigError, load_config\n"
+            "cfg = load_config(raw={'geometry': {'generator': 'spinal_canal'}})\n"
+            "assert cfg['geometry']['dimensions']['cord_gap'] == 0.01\n"
+            "try:\n"
+            f"    load_config(raw={{'geometry': {raw!r}}})\n"
+            "    message = None\n"
+            "except ConfigError as exc:\n"
+            "    message = str(exc)\n"
+            "print(json.dumps([message, sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('gmsh', 'dolfinx') or m.startswith('partitioned.geometry'))]))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=Path(__file__).parent.parent, check=True).stdout
+    got, loaded = json.loads(out.splitlines()[-1])
+    assert got is not None and message in got and "\n" not in got
+    assert loaded == []
 
 
 def test_cli_reports_config_errors_without_a_traceback(tmp_path, capsys):

@@ -140,10 +140,9 @@ def compliance_budget(c: dict, cfg: dict, levels=("C2", "T5", "L1")) -> dict:
     -2 pi R u_c against the level's mean CSF pressure over the cycle (with
     r^2); the cord's measured value holds its radial and axial-motion parts."""
     from foundation import ligaments
-    from partitioned.geometry import default_dimensions
     from partitioned.geometry.generators import CNSProfile
     prm, phys = cfg["parameters"], cfg["physics"]
-    d = {**default_dimensions("cns"), **cfg["geometry"]["dimensions"]}
+    d = cfg["geometry"]["dimensions"]
     profile = CNSProfile(d)
     a = d["dura_radius"]
     C_dura = dura_compliance(prm, a)
@@ -202,13 +201,12 @@ def dura_compliance(params: dict, a: float) -> float:
     return 2 * math.pi * a / (E * xi / ((1 - nu ** 2) * a ** 2) + P.epidural_support(params))
 
 
-def compliance_0d(params: dict, profile_dims: dict | None = None) -> dict:
-    """0D estimates from the parameters alone: brain storage c V^p, the
-    spinal dural tube's compliance (membrane hoop stiffness in plane stress
-    with the axial strain held, plus the epidural support k^e), the
-    Moens-Korteweg wave speed of the tube and the RC time constant C/beta."""
-    from partitioned.geometry import default_dimensions
-    d = {**default_dimensions("cns"), **(profile_dims or {})}
+def compliance_0d(params: dict, d: dict) -> dict:
+    """0D estimates from the parameters and the cns dimensions ``d`` alone:
+    brain storage c V^p, the spinal dural tube's compliance (membrane hoop
+    stiffness in plane stress with the axial strain held, plus the epidural
+    support k^e), the Moens-Korteweg wave speed of the tube and the RC time
+    constant C/beta."""
     a, L = d["dura_radius"], d["dura_length"]
     dAdp = dura_compliance(params, a)                                     # [m^2/Pa]
     V_p = 4.0 / 3.0 * math.pi * d["brain_r"] ** 2 * d["brain_z"]

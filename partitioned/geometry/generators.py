@@ -22,78 +22,19 @@ import math
 
 import numpy as np
 
-from foundation import tags
+from foundation import generator_tables, tags
 
 # Bump when a generator changes its output: part of the cache key.
 GENERATOR_VERSION = "5"
 
 LEVELS = tuple(lv for lv in tags.SPINAL_LEVELS)  # cross-sections (L2 = injection)
 
-# ------------------------------------------------------------ default dims
-DEFAULTS = {
-    "cns": {
-        # brain spheroid (incl. ventricles), centre at the origin
-        "brain_r": 0.075, "brain_z": 0.062,
-        "sas_thickness": 0.00325,          # cranial SAS, uniform at the axes
-        # ventricles: an ellipse on the axis
-        "ventricle_r": 0.025, "ventricle_z": 0.0105, "ventricle_center_z": 0.005,
-        "channel_radius": 0.0015,          # ventricle -> vertex SAS, on the axis
-        # skull/funnel: the skull meets the funnel line at r = funnel_r
-        "funnel_r": 0.034,
-        "fm_radius": 0.016,                # foramen magnum (area ~ 8 cm^2)
-        "fm_below_brain": 0.023,           # FM this far below the brain's bottom
-        "stem_radius_top": 0.012, "stem_radius_fm": 0.010,
-        "transition_length": 0.020,        # below FM: 16 -> dura radius, stem -> cord
-        "cord_radius_cervical": 0.005, "cord_radius_thoracic": 0.004,
-        "cord_taper_start": 0.100, "cord_taper_end": 0.250,   # below FM
-        "cord_length": 0.450,              # below FM, truncated there (Sigma^t)
-        "dura_radius": 0.0081,             # tuned: spinal SAS ~ 100 mL
-        "dura_length": 0.600,              # below FM, closed by Gamma^e
-        "injection_depth": tags.LEVEL_DEPTH["L2"], "injection_height": 0.010,
-        "absorption_angle": 60.0,          # deg: SAS above this elevation
-        # basal cisterns (option cisterns = "basal"): the cranial CSF below this
-        # height above the foramen magnum; 20 mm keeps the cut 3 mm clear of the
-        # brain's lowest point (fm_below_brain = 23 mm)
-        "cistern_height": 0.020,
-        # mesh sizes at refinement 0, mesh_size 1
-        "h_sas": 0.00325 / 3.0, "h_channel": 0.0015 / 2.0, "h_max": 0.008,
-    },
-    "spinal_canal": {
-        "length": 0.1, "cord_radius": 0.005, "dura_radius": 0.008,
-        "cord_gap": 0.01,                  # SAS below the cord's truncation (Sigma^t faces CSF)
-        "h": 0.001,
-    },
-    "box": {
-        "width": 0.01, "depth": 0.01, "fluid_height": 0.005,
-        "porous_height": 0.005, "h": 0.001,
-    },
-    "channel": {
-        "length": 0.05, "radius": 0.005, "r_inner": 0.0, "h": 0.0005,
-    },
-}
-
-OPTIONS = {
-    # cisterns: "basal" tags the cranial CSF just above the foramen magnum as
-    # Omega^{f,cis} (no trabeculae); "none" is the seed's trabecular SAS throughout
-    "cns": {"cisterns": ("basal", "none")},
-    "spinal_canal": {"ends": ("closed", "open", "cranial_open")},
-    "box": {"fluid_region": ("spinal_sas", "cranial_sas"),
-            "porous_region": ("spinal_cord", "parenchyma", "brain_stem"),
-            "fluid_top": ("wall", "open")},
-    "channel": {"fluid_region": ("spinal_sas", "cranial_sas")},
-}
-OPTION_DEFAULTS = {
-    "cns": {"cisterns": "basal"},
-    "spinal_canal": {"ends": "closed"},
-    "box": {"fluid_region": "spinal_sas", "porous_region": "spinal_cord", "fluid_top": "wall"},
-    "channel": {"fluid_region": "spinal_sas"},
-}
-MODES = {
-    "cns": ("axisymmetric", "3d"),
-    "spinal_canal": ("axisymmetric", "3d"),
-    "box": ("planar", "3d"),
-    "channel": ("axisymmetric", "planar", "3d"),
-}
+# the generators' modes, dimensions and options: foundation/generator_tables.py
+DEFAULTS = {g: generator_tables.dimensions(g) for g in generator_tables.GENERATORS}
+OPTIONS = {g: {name: entry[0] for name, entry in table["options"].items()}
+           for g, table in generator_tables.TABLE.items()}
+OPTION_DEFAULTS = {g: generator_tables.options(g) for g in generator_tables.GENERATORS}
+MODES = {g: table["modes"] for g, table in generator_tables.TABLE.items()}
 
 
 def default_dimensions(generator: str) -> dict:
