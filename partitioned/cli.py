@@ -95,8 +95,12 @@ def _output_directory(args, cfg, name: str) -> Path:
 
 def _config_args(p: argparse.ArgumentParser):
     p.add_argument("config", help="scene configuration (TOML)")
+    _overrides_arg(p)
+
+
+def _overrides_arg(p: argparse.ArgumentParser, of: str = ""):
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override one configuration value (repeatable)")
+                   help=f"override one configuration value{of} (repeatable)")
 
 
 def _load(args):
@@ -311,8 +315,7 @@ def main(argv=None) -> int:
     p = sub.add_parser("run", help="run a scene end to end, or continue one (--resume)")
     p.add_argument("config", nargs="?", help="scene configuration (TOML); with --resume: "
                    "optional, checked against the checkpointed run's")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override one configuration value (repeatable)")
+    _overrides_arg(p)
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("compare", help="monolithic vs partitioned variants on one scene")
@@ -401,8 +404,7 @@ def main(argv=None) -> int:
                        "apart: each number's observed order, Richardson estimate and uncertainty "
                        "at the scene's mesh and dt (resumable; docs/model.md 6.4)")
     p.add_argument("config", help="the physiological protocol's configuration (TOML)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override one configuration value of every run (repeatable)")
+    _overrides_arg(p, " of every run")
     p.add_argument("--control", metavar="CONFIG", help="the control run's configuration "
                    "(an injection of 0 mL); needed with --injections")
     p.add_argument("--injections", nargs="*", metavar="CONFIG",
