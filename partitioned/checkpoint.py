@@ -98,15 +98,37 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 def config_differences(stored: dict, cfg: dict) -> list[str]:
     """``key: stored vs here`` for every key that differs and that a resumed
-    run may not change (NaN equals NaN)."""
+    run may not change (NaN equals NaN). A key the checkpoint does not hold
+    (one the schema gained after it was written, e.g. a generator's dimension
+    of a checkpoint that stored only the overrides) matches its default."""
+    from partitioned.config import schema_default
     a, b = _flatten(storable_config(stored)), _flatten(storable_config(cfg))
+
+    def same(x, y):
+        return json.dumps(x, sort_keys=True) == json.dumps(y, sort_keys=True)
+
+    def stored_value(key) -> str:
+        if key in a:
+            return repr(a[key])
+        try:
+            return f"absent (the default {schema_default(key, cfg)!r})"
+        except KeyError:
+            return "absent"
     diffs = []
     for key in sorted(set(a) | set(b)):
         if key.startswith(RESUMABLE_CHANGES):
             continue
-        if json.dumps(a.get(key), sort_keys=True) != json.dumps(b.get(key), sort_keys=True):
-            diffs.append(f"{key} = {a.get(key, '(absent)')!r} in the checkpoint, "
-                         f"{b.get(key, '(absent)')!r} here")
+        if key not in a and key in b:
+            try:
+                if same(b[key], schema_default(key, cfg)):
+                    continue
+            except KeyError:   # no default: a difference
+                pass
+        if a.get(key) == {} and key not in b and any(k.startswith(f"{key}.") for k in b):
+            continue   # an empty section there, its keys here: each compared above
+        if not same(a.get(key), b.get(key)):
+            diffs.append(f"{key} = {stored_value(key)} in the checkpoint, "
+                         f"{repr(b[key]) if key in b else 'absent'} here")
     return diffs
 
 

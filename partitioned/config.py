@@ -448,7 +448,7 @@ def validate(raw: dict) -> dict:
     from subsolvers.linear_solver import options_error
     if (problem := options_error(cfg["solver"]["petsc_options"])) is not None:
         raise ConfigError(problem)
-    _check_geometry(cfg)
+    check_geometry(cfg)
     _check_time(cfg)
     if cfg["solver"]["min_iterations"] > cfg["solver"]["max_iterations"]:
         raise ConfigError(f"solver.min_iterations = {cfg['solver']['min_iterations']} > "
@@ -533,7 +533,28 @@ def _check_transmission(tr: dict) -> dict:
     return tr
 
 
-def _check_geometry(cfg):
+def schema_default(key: str, cfg: dict):
+    """The schema's default of the dotted ``key`` for the scene ``cfg``
+    (``time.dt``, ``solver.loose.passes``, ``solver.acceleration.omega`` of its
+    acceleration type, ``geometry.dimensions.dura_radius`` of its generator);
+    KeyError where the schema declares none."""
+    parts = key.split(".")
+    tables = {("solver", "loose"): lambda: LOOSE_SCHEMA,
+              ("solver", "transmission"): lambda: TRANSMISSION_SCHEMA,
+              ("solver", "acceleration"):
+                  lambda: acceleration_keys(cfg["solver"]["acceleration"]["type"]),
+              ("geometry", "dimensions"):
+                  lambda: GENERATOR_SCHEMA[cfg["geometry"]["generator"]]["dimensions"],
+              ("geometry", "options"):
+                  lambda: GENERATOR_SCHEMA[cfg["geometry"]["generator"]]["options"]}
+    if len(parts) == 3 and tuple(parts[:2]) in tables:
+        return tables[tuple(parts[:2])]()[parts[2]].default
+    if len(parts) == 2:
+        return SCHEMA[parts[0]][parts[1]].default
+    raise KeyError(key)
+
+
+def check_geometry(cfg):
     """The generator's mode, and its dimensions and options against its keys
     (GENERATOR_SCHEMA), every default filled in; no meshing code is loaded."""
     geo = cfg["geometry"]

@@ -144,6 +144,22 @@ def test_the_config_a_checkpoint_stores_validates_again(settings):
     assert resumable_raw(cfg) is None
 
 
+def test_a_checkpoint_holding_only_the_geometry_overrides_still_matches():
+    """Checkpoints written before the generators' dimensions were part of the
+    schema store only the overrides of [geometry.dimensions] (the options
+    were filled already): they compare equal to the filled config, and a
+    real difference is still named."""
+    from partitioned.checkpoint import config_differences, storable_config
+    from partitioned.config import load_config
+    cfg = load_config(SEGMENT, ["geometry.dimensions.length=0.08"])
+    old = storable_config(cfg)
+    old["geometry"]["dimensions"] = {"length": 0.08}
+    assert config_differences(old, cfg) == []
+    old["geometry"]["dimensions"] = {}
+    assert config_differences(old, cfg) == [
+        "geometry.dimensions.length = absent (the default 0.1) in the checkpoint, 0.08 here"]
+
+
 def test_help_texts_say_the_defaults_the_code_uses(capsys):
     """The defaults in --help are the modules' own constants (study: the
     iteration cap is study.MAX_ITERATIONS, not the config's)."""

@@ -11,7 +11,7 @@ import pytest
 from partitioned import checkpoint as ckpt
 from partitioned.config import ConfigError, step_count
 from partitioned.experiments import protocol_convergence as pc
-from partitioned.experiments.physiology import PERIODIC_STATE
+from partitioned.experiments.physiology import PERIODIC_STATE, time_loop_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 PHYS = CONFIGS / "cns_physiological.toml"
@@ -86,13 +86,15 @@ def test_table_recovers_known_orders():
 
 def _fake_run(run, step, results, periodic=True):
     """A finished (or not) run's checkpoint manifest and summary, as the
-    time loop writes them, without a state file (state() reads the manifest)."""
+    time loop writes them, without a state file (state() reads the manifest):
+    a restart's config holds the valve threshold of its set's periodic state."""
     run.directory.mkdir(parents=True, exist_ok=True)
+    cfg = run.cfg if run.kind == "physiological" else time_loop_config(run.cfg)
     manifest = {"format": ckpt.FORMAT, "step": step, "time": 0.0, "file": "none.h5",
                 "sha256": "", "bytes": 0, "processes": 1,
-                "config": json.loads(json.dumps(ckpt.storable_config(run.cfg), default=str))}
+                "config": json.loads(json.dumps(ckpt.storable_config(cfg), default=str))}
     if run.kind == "physiological" and periodic:
-        manifest[PERIODIC_STATE] = {"step": step}
+        manifest[PERIODIC_STATE] = {"step": step, "absorption_threshold": 1040.0}
     (run.directory / ckpt.MANIFEST).write_text(json.dumps(manifest))
     (run.directory / "summary.json").write_text(json.dumps({"results": results}))
 

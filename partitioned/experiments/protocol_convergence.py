@@ -16,9 +16,10 @@ Per quantity (:data:`QUANTITIES`) and direction: the three values, the
 observed order p and Richardson estimate q_R
 (:func:`partitioned.experiments.study_quantities.observed_order`, refinement
 ratio 2) and the uncertainty of the default, ``|q_default - q_R| / |q_R|``.
-Without an observed order (differences of changing sign, or p <= 0) there is
-no Richardson estimate; the table then gives how far the default lies from
-the finest level, which is what refinement has shown and no bound.
+Without an observed order (differences of changing sign), or with one outside
+:data:`ASYMPTOTIC_ORDERS`, there is no Richardson estimate; the table then
+gives how far the default lies from the finest level, which is what
+refinement has shown and no bound.
 
 Outputs: ``convergence.csv`` (set, quantity, unit, value), ``report.md``,
 ``summary.json`` and ``convergence.png``. Fields are not written
@@ -37,7 +38,7 @@ from pathlib import Path
 from partitioned import checkpoint as ckpt
 from partitioned.config import ConfigError, load_config, step_count
 from partitioned.outputs import write_summary
-from partitioned.experiments.physiology import PERIODIC_STATE
+from partitioned.experiments.physiology import PERIODIC_STATE, time_loop_config
 from partitioned.experiments.study_quantities import observed_order
 
 #: set name -> (mesh levels added to the scene's, divisor of its Δt)
@@ -59,6 +60,11 @@ QUANTITIES = (
     ("cord C2 peak-to-peak displacement", "mm", ("cord", "C2", "peak-to-peak displacement [mm]")),
 )
 RISE = "ICP rise at the end of the injection vs control [Pa]"
+#: observed orders taken as asymptotic. Backward Euler is first order in dt and
+#: the elements at most third order in h for these quantities; an order below
+#: 0.5 means the differences hardly shrink (Richardson would extrapolate far
+#: beyond the data), one above 4 that they shrink by chance (a sign change near)
+ASYMPTOTIC_ORDERS = (0.5, 4.0)
 
 
 @dataclass
@@ -113,14 +119,14 @@ def plan(physiological, control=None, injections=(), overrides=(), output=None,
                  f"time.dt={base['time']['dt'] / divisor!r}", "output.field_interval=0"]
         phys = outdir / s / base["scene"]["name"]
         runs.append(_run(s, "physiological", physiological, [*overrides, *level], phys))
-        ctrl = None
+        # every restart names the set's control, the control too (its rise
+        # against itself is zero: the reading checked)
+        ctrl = outdir / s / loaded[0][2]["scene"]["name"] if loaded else None
         for kind, path, cfg in loaded:
-            where = outdir / s / cfg["scene"]["name"]
-            extra = [f"protocol.initial_state={phys}",
-                     *([f"time.end_time={end_time!r}"] if end_time is not None else []),
-                     *([f"protocol.control={ctrl}"] if kind == "injection" else [])]
-            runs.append(_run(s, kind, path, [*overrides, *level, *extra], where))
-            ctrl = where if kind == "control" else ctrl
+            extra = [f"protocol.initial_state={phys}", f"protocol.control={ctrl}",
+                     *([f"time.end_time={end_time!r}"] if end_time is not None else [])]
+            runs.append(_run(s, kind, path, [*overrides, *level, *extra],
+                             outdir / s / cfg["scene"]["name"]))
     return outdir, runs
 
 
@@ -147,7 +153,10 @@ def state(run: Run) -> str:
     if not (run.directory / ckpt.MANIFEST).exists():
         return "new"
     manifest = ckpt.read_manifest(run.directory)
-    diffs = ckpt.config_differences(_paths_resolved(manifest["config"]), _paths_resolved(run.cfg))
+    # an injection runs with the valve threshold of its periodic state (which
+    # exists: the run started from it)
+    planned = run.cfg if run.kind == "physiological" else time_loop_config(run.cfg)
+    diffs = ckpt.config_differences(_paths_resolved(manifest["config"]), _paths_resolved(planned))
     if diffs:
         raise ckpt.CheckpointError(f"convergence: {run.directory}/ holds another run than the "
                                    f"one planned: {'; '.join(diffs)}; move it away or choose "
@@ -246,6 +255,8 @@ def table(values: dict) -> list[dict]:
         for direction, sets in DIRECTIONS.items():
             vals = [values.get(s, {}).get(q, ("", math.nan))[1] for s in sets]
             p, rich = observed_order(*vals)
+            if not ASYMPTOTIC_ORDERS[0] <= p <= ASYMPTOTIC_ORDERS[1]:
+                rich = math.nan
             unc = abs(at - rich) / abs(rich) if math.isfinite(rich) and rich else math.nan
             spread = abs(at - vals[-1]) / abs(vals[-1]) if vals[-1] else math.nan
             entry[direction] = {"values": vals, "order": p, "richardson": rich,
@@ -267,7 +278,10 @@ def _direction_cell(d: dict) -> str:
         return f"{d['order']:.2g}, {_g(d['richardson'])}, **{d['uncertainty']:.2%}**"
     if not all(map(math.isfinite, d["values"])):
         return "not all levels run"
-    return f"no order; default vs finest {d['to finest']:.2%}"
+    p = d["order"]
+    why = ("no order (differences change sign)" if not math.isfinite(p)
+           else f"differences grow (p = {p:.2g})" if p < 0 else f"p = {p:.2g}, not asymptotic")
+    return f"{why}; default vs finest {d['to finest']:.2%}"
 
 
 def report_lines(rows: list[dict], runs: list[Run]) -> list[str]:
