@@ -598,6 +598,10 @@ def _check_protocol(cfg):
                           f"{pro['max_cycles']}")
     if pro["kind"] == "none":
         return
+    if cfg["geometry"]["generator"] != "cns":
+        raise ConfigError(f"protocol.kind = {pro['kind']!r} analyses the seed's quantities (the "
+                          "ICP, the foramen magnum's flow, the spinal levels), which only "
+                          f"geometry.generator = 'cns' has, not {cfg['geometry']['generator']!r}")
     period, dt = cfg["time"]["cycle_period"], cfg["time"]["dt"]
     if abs(period / dt - round(period / dt)) > 1e-9 * period / dt:
         raise ConfigError(f"protocol.kind = {pro['kind']!r} compares whole cycles: "

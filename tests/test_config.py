@@ -101,6 +101,8 @@ BAD = [  # (raw config, --set overrides, words the message must contain)
      "absorption_threshold = nan is measured as the maximum CSF pressure over the last physiological cycle"),
     ({"physics": {"injection": True}, "geometry": {"dimensions": {"injection_depth": 0.7}}}, [],
      "puts the injection site outside the spinal SAS"),
+    ({"geometry": {"generator": "spinal_canal"}, "protocol": {"kind": "physiological"}}, [],
+     "which only geometry.generator = 'cns' has, not 'spinal_canal'"),
 ]
 
 

@@ -94,7 +94,7 @@ def _fake_run(run, step, results, periodic=True):
                 "sha256": "", "bytes": 0, "processes": 1,
                 "config": json.loads(json.dumps(ckpt.storable_config(cfg), default=str))}
     if run.kind == "physiological" and periodic:
-        manifest[PERIODIC_STATE] = {"step": step, "absorption_threshold": 1040.0}
+        manifest[PERIODIC_STATE] = {"step": step, "periodic": True, "absorption_threshold": 1040.0}
     (run.directory / ckpt.MANIFEST).write_text(json.dumps(manifest))
     (run.directory / "summary.json").write_text(json.dumps({"results": results}))
 
@@ -105,12 +105,14 @@ def test_state_keeps_resumes_and_refuses(tmp_path):
     assert pc.state(phys) == "new"
     _fake_run(phys, 720, {}, periodic=False)
     assert pc.state(phys) == "resume"
-    assert pc.command(phys, "resume")[-2:] == ["--resume", str(phys.directory)]
     _fake_run(phys, 720, {})
     assert pc.state(phys) == "done"
     _fake_run(control, 100, {})
     assert pc.state(control) == "resume"
-    assert pc.command(control, "resume")[-2:] == ["--set", "time.end_time=61.0"]
+    resume = pc.command(control, "resume")
+    assert resume[resume.index("--resume") + 1] == str(control.directory)
+    assert [resume[i + 1] for i, a in enumerate(resume) if a == "--set"] == [
+        "output.field_interval=0", "time.end_time=61.0"]   # what a resume may change
     _fake_run(control, 4880, {})   # 61 s of 12.5 ms
     assert pc.state(control) == "done"
     other = pc.plan(PHYS, CONTROL, INJECTIONS, output=tmp_path, overrides=["time.dt=0.01"])[1][1]
@@ -148,3 +150,33 @@ def test_report_from_finished_runs(tmp_path):
     summary = json.loads((outdir / "summary.json").read_text())
     assert summary["runs"]["dt_4/cns_injection_1ml"] == "new"
     assert (outdir / "convergence.png").stat().st_size > 0
+
+
+@pytest.mark.fem
+@pytest.mark.slow
+def test_the_study_runs_resumes_and_keeps(tmp_path, capsys):
+    """The real thing on the coarsest cns mesh, in time only (3 physiological
+    runs of 20, 40 and 80 steps a cycle): two cycles each (never periodic at a
+    tolerance of 1e-12), then, with three cycles allowed, each run is resumed,
+    not started again, and a third call finds every run done and launches
+    nothing."""
+    from partitioned import cli
+    argv = ["convergence", str(PHYS), "--only", "time", "--output", str(tmp_path),
+            "--set", "geometry.refinement=-2", "--set", "time.dt=0.05",
+            "--set", "time.periodicity_tolerance=1e-12"]
+    assert cli.main([*argv, "--set", "protocol.max_cycles=2"]) == 0
+    out = capsys.readouterr().out
+    assert out.count(": new run") == 3
+    assert cli.main([*argv, "--set", "protocol.max_cycles=3"]) == 0
+    out = capsys.readouterr().out
+    assert out.count(": resume run") == 3 and ": new run" not in out
+    for s in pc.DIRECTIONS["time"]:
+        summary = json.loads((tmp_path / s / "cns_physiological" / "summary.json").read_text())
+        assert summary["results"]["periodicity"]["cycles"] == 3
+        assert [a["from step"] for a in summary["attempts"]] == [0, 40 * pc.SETS[s][1]]
+    assert cli.main([*argv, "--set", "protocol.max_cycles=3"]) == 0
+    assert " run (log " not in capsys.readouterr().out
+    report = (tmp_path / "report.md").read_text()
+    assert "Runs not finished: none" in report
+    row = next(line for line in report.splitlines() if line.startswith("| ICP amplitude |"))
+    assert "–" not in row.split("|")[5]   # the three time levels all have a value

@@ -367,7 +367,7 @@ def _report(cfg, problem, bundle, outcome, series, changes, start, n_cycle, extr
                      "processes": comm.size},
             "modelling choices": {k: cfg["physics"][k] for k in
                                   ("winkler_brain_stem", "winkler_spinal", "trabecular_cisterns")}
-            | {"cisterns": cfg["geometry"]["options"]["cisterns"]}}
+            | {k: v for k, v in cfg["geometry"]["options"].items() if k == "cisterns"}}
     if start is not None:
         info["initial state"] = {"file": pro["initial_state"], **start}
         info["valve threshold p_th [Pa]"] = cfg["parameters"]["absorption_threshold"]

@@ -161,10 +161,12 @@ def state(run: Run) -> str:
         raise ckpt.CheckpointError(f"convergence: {run.directory}/ holds another run than the "
                                    f"one planned: {'; '.join(diffs)}; move it away or choose "
                                    "another --output")
-    if run.kind == "physiological":
+    last = manifest["step"] >= step_count(run.cfg)   # physiological: max_cycles cycles
+    if run.kind == "physiological":   # ended, and periodic or out of cycles
         ended = manifest.get(PERIODIC_STATE)
-        return "done" if ended and ended.get("step") == manifest["step"] else "resume"
-    return "done" if manifest["step"] >= step_count(run.cfg) else "resume"
+        return ("done" if ended and ended.get("step") == manifest["step"]
+                and (ended.get("periodic") or last) else "resume")
+    return "done" if last else "resume"
 
 
 def state_or_none(run: Run) -> str | None:
@@ -180,9 +182,10 @@ def command(run: Run, how: str, processes: int = 1) -> list[str]:
     launch = ([sys.executable] if processes == 1 else
               ["mpirun", "-n", str(processes), sys.executable])
     sets = [a for o in run.overrides for a in ("--set", o)]
-    if how == "resume":   # end_time may have moved (a resumable change)
+    if how == "resume":   # with the changes a resume may make (more cycles, a later end)
         return [*launch, "-m", "partitioned.cli", "run", "--resume", str(run.directory),
-                *[a for o in run.overrides if o.startswith("time.end_time=") for a in ("--set", o)]]
+                *[a for o in run.overrides if o.startswith(ckpt.RESUMABLE_CHANGES)
+                  for a in ("--set", o)]]
     return [*launch, "-m", "partitioned.cli", "run", str(run.config), *sets,
             "--set", f"output.directory={run.directory}"]
 
