@@ -309,3 +309,14 @@ def test_valve_threshold_is_absolute():
         # the valve's rate is evaluated from the same solution: round-off only
         assert q["valve.absorption_rate_ml_per_s"] == pytest.approx(expected, rel=1e-9, abs=1e-15)
         assert (expected > 0) == (p_th < 600.0)
+
+
+def test_harmonic_amplitudes_of_a_known_waveform():
+    """q = 0.5 sin(2 pi t) + 2 cos(6 pi t) + 7 over one 1 s cycle of 80 steps:
+    amplitudes 0.5, 0, 2 at k = 1, 2, 3 and the phase of the first -pi/2
+    (exact for a sampled trigonometric polynomial: 1e-12 is round-off)."""
+    from partitioned.experiments.physiology_analysis import harmonic
+    t = np.arange(1, 81) / 80.0
+    q = 0.5 * np.sin(2 * np.pi * t) + 2.0 * np.cos(6 * np.pi * t) + 7.0
+    assert [abs(harmonic(t, q, 1.0, k)) for k in (1, 2, 3)] == pytest.approx([0.5, 0.0, 2.0], abs=1e-12)
+    assert np.angle(harmonic(t, q, 1.0, 1)) == pytest.approx(-np.pi / 2, abs=1e-12)

@@ -101,6 +101,19 @@ def pulse_wave_speed_peak_times(t: np.ndarray, flows: dict, period: float) -> di
             "monotonic peak times": bool(np.all(np.diff(tp) >= 0))}
 
 
+def harmonic(t: np.ndarray, q: np.ndarray, period: float, k: int = 1) -> complex:
+    """The k-th cardiac harmonic of ``q`` over one cycle sampled uniformly at
+    ``t``: its complex amplitude, ``q ~ Re(c exp(2 pi i k t / period))``."""
+    q = np.asarray(q, float)
+    return complex(2.0 * np.sum((q - q.mean()) * np.exp(-2j * np.pi * k * np.asarray(t, float)
+                                                        / period)) / len(q))
+
+
+#: harmonics of the CSF flow in the report: 1-6 Hz at the seed's 1 s cycle, the
+#: closed canal's resonance among them (docs/model.md §6.4)
+HARMONICS = 6
+
+
 def pulse_wave_speed_phase(t: np.ndarray, flows: dict, period: float) -> dict:
     """The first-harmonic estimator: the phase of each level's flow at the
     cardiac frequency, unwrapped along the depth, turned into a delay
@@ -109,10 +122,7 @@ def pulse_wave_speed_phase(t: np.ndarray, flows: dict, period: float) -> dict:
     jump by a step when two peaks trade places; ``t`` uniform over one cycle."""
     names = list(flows)
     t = np.asarray(t, float)
-    phase = []
-    for name in names:
-        q = np.asarray(flows[name], float)
-        phase.append(-np.angle(np.sum((q - q.mean()) * np.exp(-2j * np.pi * t / period))))
+    phase = [-np.angle(harmonic(t, flows[name], period)) for name in names]
     delay = np.unwrap(np.array(phase)) * period / (2 * np.pi)
     depth = np.array([DEPTH[n] for n in names])
     slope, icpt, r2 = linear_fit(delay, depth)
@@ -258,6 +268,9 @@ def analyse_physiological(data: dict, cfg: dict, n: int) -> dict:
     sv = {s.replace("level_", ""): 0.5 * float(np.abs(q).sum()) * dt for s, q in flows.items()}
     out["stroke volume [mL]"] = sv
     out["stroke volume / blood stroke volume"] = {k: v / sv_blood for k, v in sv.items()}
+    out["flow harmonics [mL/s]"] = {s.replace("level_", ""): [abs(harmonic(t, q, period, k))
+                                                             for k in range(1, HARMONICS + 1)]
+                                    for s, q in flows.items()}
     out["foramen magnum"] = {"peak craniocaudal flow [mL/s]": float(-q_fm.min()),
                              "peak caudocranial flow [mL/s]": float(q_fm.max()),
                              "net volume over the cycle [mL]": float(q_fm.sum() * dt),

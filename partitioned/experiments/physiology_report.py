@@ -58,6 +58,10 @@ def report_physiological(res: dict) -> list[str]:
             L.append(_row(f"CSF stroke volume / blood stroke volume at {k}", ratio[k], "",
                           ">= 0.25 (docs/model.md §6)", _verdict(ratio[k], 0.25, math.inf)))
     L.append(_row("blood stroke volume [mL]", res["blood"]["stroke volume [mL]"], "", "", ""))
+    for k, amps in res.get("flow harmonics [mL/s]", {}).items():
+        if k in ("foramen_magnum", "C2"):
+            L.append(_row(f"CSF flow at {k}: amplitude of the cardiac harmonics 1-{len(amps)} "
+                          "[mL/s]", " / ".join(f"{a:.3g}" for a in amps), "", "", ""))
     for lv, c in res["cord"].items():
         seed_v = SEED["cord_p2p_velocity"].get(lv, "")
         rng = "3-12 (window of docs/model.md §6); in vivo 5.8±2.0 C2/C3, 6.78±2.8 C5/C6" if lv in ("C2", "C3", "C5", "C6") else ""

@@ -58,6 +58,9 @@ QUANTITIES = (
     ("cord C2 peak craniocaudal displacement", "mm",
      ("cord", "C2", "peak craniocaudal displacement from cycle start [mm]")),
     ("cord C2 peak-to-peak displacement", "mm", ("cord", "C2", "peak-to-peak displacement [mm]")),
+    # where in the waveform the time step matters: the closed canal's resonance
+    *((f"C2 flow, harmonic {k} ({k} Hz at a 1 s cycle)", "mL/s", ("flow harmonics [mL/s]", "C2", k - 1))
+      for k in (1, 2, 3, 4)),
 )
 RISE = "ICP rise at the end of the injection vs control [Pa]"
 #: observed orders taken as asymptotic. Backward Euler is first order in dt and
@@ -223,10 +226,11 @@ def _results(directory: Path) -> dict | None:
 
 
 def _dig(d, path):
-    for k in path:
-        if not isinstance(d, dict) or k not in d:
+    for k in path:   # dict keys, or an index into a list
+        try:
+            d = d[k]
+        except (KeyError, IndexError, TypeError):
             return math.nan
-        d = d[k]
     return float(d) if isinstance(d, (int, float)) else math.nan
 
 

@@ -10,6 +10,7 @@ import math
 import numpy as np
 
 from foundation.signals import ML  # m^3 per mL
+from partitioned.experiments.physiology_analysis import harmonic
 
 #: quantities of interest: label -> recorded quantity
 QOIS = {"flow_FM": "fluid.flow_rate_foramen_magnum", "flow_C2": "fluid.flow_rate_level_C2",
@@ -28,8 +29,7 @@ def pulse_wave_speed(times, quantities: list[dict], period: float) -> float:
         key = f"fluid.flow_rate_level_{level}"
         if not quantities or key not in quantities[0]:
             continue
-        q = np.array([row[key] for row in quantities])
-        c = np.sum((q - q.mean()) * np.exp(-2j * np.pi * t / period))
+        c = harmonic(t, [row[key] for row in quantities], period)
         depth.append(z)
         delay.append(-np.angle(c))
     if len(depth) < 2:
