@@ -262,6 +262,24 @@ def cmd_stability(args) -> int:
     return 0
 
 
+def cmd_keys(args) -> int:
+    from partitioned.config import GENERATORS, schema_tables
+    if args.generator is not None and args.generator not in GENERATORS:
+        raise ConfigError(f"--generator {args.generator!r} is not one of {', '.join(GENERATORS)}")
+    tables = schema_tables(args.generator)
+    wanted = [t for t in tables if not args.sections
+              or any(t == s or t.startswith(f"{s}.") or t.startswith(f"{s} ") for s in args.sections)]
+    if not wanted:
+        raise ConfigError(f"no section {' '.join(args.sections)}; the sections: "
+                          + ", ".join(dict.fromkeys(t.split(" ")[0] for t in tables)))
+    for name in wanted:
+        print(f"\n[{name}]\n\n| key | default | unit | what |\n|---|---|---|---|")
+        for key, k in tables[name].items():
+            choices = f" (one of {', '.join(map(str, k.choices))})" if k.choices else ""
+            print(f"| `{key}` | `{k.default!r}` | {k.unit} | {k.doc}{choices} |")
+    return 0
+
+
 def cmd_convergence(args) -> int:
     from mpi4py import MPI
     from partitioned.experiments import protocol_convergence as pc
@@ -308,6 +326,12 @@ def main(argv=None) -> int:
     p = sub.add_parser("check", help="validate a scene and print what will be built")
     _config_args(p)
     p.set_defaults(func=cmd_check)
+    p = sub.add_parser("keys", help="every configuration key: its default, unit and meaning, "
+                       "from the schema (markdown tables)")
+    p.add_argument("sections", nargs="*", metavar="SECTION",
+                   help="only these sections (e.g. time solver.loose geometry); default: all")
+    p.add_argument("--generator", help="geometry dimensions and options of this generator only")
+    p.set_defaults(func=cmd_keys)
     p = sub.add_parser("mesh", help="mesh a scene: XDMF, PNG picture and report")
     _config_args(p)
     p.add_argument("--output", help="directory (default: <output.directory>/mesh)")

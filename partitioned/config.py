@@ -533,6 +533,27 @@ def _check_transmission(tr: dict) -> dict:
     return tr
 
 
+def schema_tables(generator: str | None = None) -> dict[str, dict[str, Key]]:
+    """Every table of keys the schema holds, by dotted section: the sections,
+    ``solver.transmission``, ``solver.loose``, ``solver.acceleration`` of each
+    built-in type, ``geometry.dimensions`` / ``geometry.options`` of each
+    generator (of ``generator`` only, if given). What ``partitioned keys``
+    prints: the reference of every setting, its default, unit and meaning."""
+    out = {}
+    for section, keys in SCHEMA.items():
+        out[section] = keys
+        if section == "geometry":
+            for gen in [generator] if generator else GENERATORS:
+                for part, table in GENERATOR_SCHEMA[gen].items():
+                    out[f"geometry.{part} ({gen})"] = table
+        if section == "solver":
+            out["solver.transmission"] = TRANSMISSION_SCHEMA
+            out["solver.loose"] = LOOSE_SCHEMA
+            for typ, table in ACCELERATION_SCHEMA.items():
+                out[f"solver.acceleration (type = {typ!r})"] = table
+    return out
+
+
 def schema_default(key: str, cfg: dict):
     """The schema's default of the dotted ``key`` for the scene ``cfg``
     (``time.dt``, ``solver.loose.passes``, ``solver.acceleration.omega`` of its

@@ -247,3 +247,20 @@ def test_a_setting_that_does_not_fit_the_interface_is_a_configuration_error(caps
     _fails(capsys, ["run", BOX] + [a for s in settings for a in ("--set", s)] + _out(tmp_path), 2,
            "[solver] does not fit this scene", "krylov_memory_mb = 0.001 MiB cannot hold")
     assert not (tmp_path / "results" / "quantities.csv").exists()
+
+
+def test_keys_prints_every_key_of_the_schema_with_its_default(capsys):
+    """`partitioned keys` is the schema as tables: every key of every table
+    (sections, sub-sections, each generator's dimensions and options, each
+    acceleration type's keys) with its default; a section it lacks is one line."""
+    from partitioned.config import schema_tables
+    assert cli.main(["keys"]) == 0
+    out = capsys.readouterr().out
+    for name, table in schema_tables().items():
+        assert f"[{name}]" in out
+        for key, k in table.items():
+            assert f"| `{key}` | `{k.default!r}` |" in out
+    assert cli.main(["keys", "geometry", "--generator", "box"]) == 0
+    out = capsys.readouterr().out
+    assert "[geometry.dimensions (box)]" in out and "(cns)" not in out and "[time]" not in out
+    _fails(capsys, ["keys", "tme"], 2, "no section tme; the sections: scene, geometry")
