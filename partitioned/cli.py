@@ -5,7 +5,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from partitioned.config import SCHEMA, ConfigError, check_initial_state, load_config, step_count
+from partitioned.config import (GENERATORS, SCHEMA, ConfigError, check_initial_state, load_config,
+                                step_count)
 from partitioned.scene import Scene
 
 #: exit code -> how the command ended (README.md and docs/outputs.md, "How a run
@@ -263,9 +264,7 @@ def cmd_stability(args) -> int:
 
 
 def cmd_keys(args) -> int:
-    from partitioned.config import GENERATORS, schema_tables
-    if args.generator is not None and args.generator not in GENERATORS:
-        raise ConfigError(f"--generator {args.generator!r} is not one of {', '.join(GENERATORS)}")
+    from partitioned.config import schema_tables
     tables = schema_tables(args.generator)
     wanted = [t for t in tables if not args.sections
               or any(t == s or t.startswith(f"{s}.") or t.startswith(f"{s} ") for s in args.sections)]
@@ -330,7 +329,8 @@ def main(argv=None) -> int:
                        "from the schema (markdown tables)")
     p.add_argument("sections", nargs="*", metavar="SECTION",
                    help="only these sections (e.g. time solver.loose geometry); default: all")
-    p.add_argument("--generator", help="geometry dimensions and options of this generator only")
+    p.add_argument("--generator", choices=GENERATORS,
+                   help="geometry dimensions and options of this generator only")
     p.set_defaults(func=cmd_keys)
     p = sub.add_parser("mesh", help="mesh a scene: XDMF, PNG picture and report")
     _config_args(p)
