@@ -82,7 +82,7 @@ def test_injection_without_region_is_not_applicable():
     assert "injection" in rows[0]["status"]
 
 
-def test_sweep_covers_the_issue_values():
+def test_sweep_covers_the_stiff_and_extreme_values():
     cfg = load_config(CONFIG, REGIME)
     got = {}
     for c in sweeps.cases(cfg):
