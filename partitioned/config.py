@@ -448,7 +448,7 @@ def validate(raw: dict) -> dict:
     from subsolvers.linear_solver import options_error
     if (problem := options_error(cfg["solver"]["petsc_options"])) is not None:
         raise ConfigError(problem)
-    check_geometry(cfg)
+    _check_geometry(cfg)
     _check_time(cfg)
     if cfg["solver"]["min_iterations"] > cfg["solver"]["max_iterations"]:
         raise ConfigError(f"solver.min_iterations = {cfg['solver']['min_iterations']} > "
@@ -575,7 +575,7 @@ def schema_default(key: str, cfg: dict):
     raise KeyError(key)
 
 
-def check_geometry(cfg):
+def _check_geometry(cfg):
     """The generator's mode, and its dimensions and options against its keys
     (GENERATOR_SCHEMA), every default filled in; no meshing code is loaded."""
     geo = cfg["geometry"]

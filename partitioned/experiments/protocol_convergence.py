@@ -234,12 +234,12 @@ def _dig(d, path):
     return float(d) if isinstance(d, (int, float)) else math.nan
 
 
-def collect(runs: list[Run]) -> dict[str, dict[str, tuple[str, float]]]:
-    """set -> quantity label -> (unit, value) from the finished runs'
-    summaries (nan where a run is missing)."""
+def collect(runs: list[Run], states: list) -> dict[str, dict[str, tuple[str, float]]]:
+    """set -> quantity label -> (unit, value) from the summaries of the runs
+    whose ``states`` (:func:`state_or_none`) are done (nan for the others)."""
     values: dict = {}
-    for r in runs:
-        res = _results(r.directory) if state_or_none(r) == "done" else None
+    for r, st in zip(runs, states):
+        res = _results(r.directory) if st == "done" else None
         row = values.setdefault(r.set, {})
         if r.kind == "physiological":
             for label, unit, path in QUANTITIES:
@@ -291,7 +291,7 @@ def _direction_cell(d: dict) -> str:
     return f"{why}; default vs finest {d['to finest']:.2%}"
 
 
-def report_lines(rows: list[dict], runs: list[Run]) -> list[str]:
+def report_lines(rows: list[dict], runs: list[Run], states: list) -> list[str]:
     base = next(r for r in runs if r.set == "default" and r.kind == "physiological").cfg
     lines = [f"# {base['scene']['name']}: the protocol refined in space and in time apart", "",
              f"Default: mesh level {base['geometry']['refinement']}, Δt = {base['time']['dt']:g} s. "
@@ -307,7 +307,7 @@ def report_lines(rows: list[dict], runs: list[Run]) -> list[str]:
                      + f" | {_direction_cell(e['space'])} | "
                      + " / ".join(_g(v) for v in e["time"]["values"])
                      + f" | {_direction_cell(e['time'])} | {e['dominated by']} |")
-    missing = [f"{r.set}/{r.name}" for r in runs if state_or_none(r) != "done"]
+    missing = [f"{r.set}/{r.name}" for r, st in zip(runs, states) if st != "done"]
     lines += ["", "Runs not finished: " + (", ".join(missing) if missing else "none"),
               "", "Figure: convergence.png"]
     return lines
@@ -317,7 +317,8 @@ def write(outdir: Path, runs: list[Run]):
     """convergence.csv, report.md, summary.json and convergence.png from the
     runs finished so far."""
     outdir.mkdir(parents=True, exist_ok=True)
-    values = collect(runs)
+    states = [state_or_none(r) for r in runs]
+    values = collect(runs, states)
     with open(outdir / "convergence.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["set", "quantity", "unit", "value"])
@@ -325,12 +326,12 @@ def write(outdir: Path, runs: list[Run]):
             for q, (unit, v) in row.items():
                 w.writerow([s, q, unit, repr(v)])
     rows = table(values)
-    (outdir / "report.md").write_text("\n".join(report_lines(rows, runs)) + "\n")
+    (outdir / "report.md").write_text("\n".join(report_lines(rows, runs, states)) + "\n")
     write_summary(outdir, {"scene": f"{runs[0].name}: the protocol refined apart",
                            "sets": {s: {"refinement shift": v[0], "dt divisor": v[1]}
                                     for s, v in SETS.items()},
-                           "runs": {f"{r.set}/{r.name}": state_or_none(r) or "another run"
-                                    for r in runs},
+                           "runs": {f"{r.set}/{r.name}": st or "another run"
+                                    for r, st in zip(runs, states)},
                            "results": {e["quantity"]: e for e in rows}})
     _figure(outdir / "convergence.png", rows)
 
