@@ -533,24 +533,32 @@ def _check_transmission(tr: dict) -> dict:
     return tr
 
 
+def _sub_schemas(generators, accelerations):
+    """``((section, part), label, keys)`` of every table of keys below a
+    section: ``[geometry.dimensions]`` / ``[geometry.options]`` of each of
+    ``generators``, ``[solver.transmission]``, ``[solver.loose]`` and
+    ``[solver.acceleration]`` of each type of ``accelerations``."""
+    for gen in generators:
+        for part, keys in GENERATOR_SCHEMA[gen].items():
+            yield ("geometry", part), f"geometry.{part} ({gen})", keys
+    yield ("solver", "transmission"), "solver.transmission", TRANSMISSION_SCHEMA
+    yield ("solver", "loose"), "solver.loose", LOOSE_SCHEMA
+    for typ in accelerations:
+        yield ("solver", "acceleration"), f"solver.acceleration (type = {typ!r})", \
+            acceleration_keys(typ)
+
+
 def schema_tables(generator: str | None = None) -> dict[str, dict[str, Key]]:
     """Every table of keys the schema holds, by dotted section: the sections,
     ``solver.transmission``, ``solver.loose``, ``solver.acceleration`` of each
     built-in type, ``geometry.dimensions`` / ``geometry.options`` of each
     generator (of ``generator`` only, if given). What ``partitioned keys``
     prints: the reference of every setting, its default, unit and meaning."""
+    subs = list(_sub_schemas([generator] if generator else GENERATORS, ACCELERATION_SCHEMA))
     out = {}
     for section, keys in SCHEMA.items():
         out[section] = keys
-        if section == "geometry":
-            for gen in [generator] if generator else GENERATORS:
-                for part, table in GENERATOR_SCHEMA[gen].items():
-                    out[f"geometry.{part} ({gen})"] = table
-        if section == "solver":
-            out["solver.transmission"] = TRANSMISSION_SCHEMA
-            out["solver.loose"] = LOOSE_SCHEMA
-            for typ, table in ACCELERATION_SCHEMA.items():
-                out[f"solver.acceleration (type = {typ!r})"] = table
+        out.update({label: table for (sec, _), label, table in subs if sec == section})
     return out
 
 
@@ -560,18 +568,13 @@ def schema_default(key: str, cfg: dict):
     acceleration type, ``geometry.dimensions.dura_radius`` of its generator);
     KeyError where the schema declares none."""
     parts = key.split(".")
-    tables = {("solver", "loose"): lambda: LOOSE_SCHEMA,
-              ("solver", "transmission"): lambda: TRANSMISSION_SCHEMA,
-              ("solver", "acceleration"):
-                  lambda: acceleration_keys(cfg["solver"]["acceleration"]["type"]),
-              ("geometry", "dimensions"):
-                  lambda: GENERATOR_SCHEMA[cfg["geometry"]["generator"]]["dimensions"],
-              ("geometry", "options"):
-                  lambda: GENERATOR_SCHEMA[cfg["geometry"]["generator"]]["options"]}
-    if len(parts) == 3 and tuple(parts[:2]) in tables:
-        return tables[tuple(parts[:2])]()[parts[2]].default
     if len(parts) == 2:
         return SCHEMA[parts[0]][parts[1]].default
+    if len(parts) == 3:
+        for where, _, table in _sub_schemas([cfg["geometry"]["generator"]],
+                                            [cfg["solver"]["acceleration"]["type"]]):
+            if where == tuple(parts[:2]):
+                return table[parts[2]].default
     raise KeyError(key)
 
 
